@@ -1,0 +1,37 @@
+# avi-orch: `make pipeline` and `make test` work as the first command on a fresh clone.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STORE  ?= artifacts
+TASK   ?= jobs/nine_rooms.toml
+WORKERS ?=
+
+.PHONY: install pipeline test lint bench clean-store
+
+install: $(VENV)/.installed
+
+# torch first, pinned: that spelling takes the CPU wheel on this disk (any other pulls a CUDA build).
+$(VENV)/.installed: pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[dev,distributed]'
+	touch $@
+
+pipeline: install
+	$(BIN)/avi-orch run $(TASK) --store $(STORE) $(if $(WORKERS),--workers $(WORKERS))
+	@echo
+	@echo "evaluations table (open_store('$(STORE)').table('evaluations')):"
+	$(BIN)/avi-orch results --store $(STORE) --table evaluations
+
+test: install
+	$(BIN)/pytest
+
+lint: install
+	$(BIN)/ruff check .
+
+bench: install
+	$(BIN)/python bench/rooms_bench.py --store $(STORE)/bench
+
+clean-store:
+	rm -rf $(STORE)/catalog.sqlite* $(STORE)/objects $(STORE)/runs $(STORE)/tmp $(STORE)/quarantine

@@ -1,0 +1,157 @@
+"""The ``avi-orch`` command line (click)."""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+from pathlib import Path
+
+import click
+
+from avi_orch.pipeline import AAVI, RunError, default_run_name, prepare_run, progress_printer, run_lock
+from avi_orch.reports import evaluation_summary, format_table
+from avi_orch.scheduler import InlineExecutor, JobFailed, Scheduler, default_workers, process_pool
+from avi_orch.store import Store, StoreError, open_store
+from avi_orch.task import TaskError, load_task, parse_task
+
+store_option = click.option("--store", "store_path", default="artifacts", show_default=True,
+                            type=click.Path(file_okay=False), help="Artifact store folder.")
+
+
+def _fail(message: str) -> None:
+    click.echo(f"avi-orch: error: {message}", err=True)
+    sys.exit(2)
+
+
+@click.group()
+@click.version_option(package_name="avi-orch")
+def main() -> None:
+    """Hierarchical RL by Abstract Value Iteration, with a job orchestrator and an artifact store."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _execute(task_text: str, origin: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
+             force: bool) -> None:
+    try:
+        task = parse_task(task_text, origin)
+    except TaskError as exc:
+        _fail(str(exc))
+    if seed is not None:
+        task = dataclasses.replace(task, seed=seed)
+    run = name or default_run_name(task)
+    store = Store(store_path)
+    store.clean_tmp(older_than=3600)
+    n_workers = default_workers() if workers is None else workers
+    factory = (lambda: InlineExecutor()) if n_workers == 0 else (lambda: process_pool(n_workers))
+    signal.signal(signal.SIGTERM, _terminate)
+    try:
+        with run_lock(store, run):
+            offset = prepare_run(store, task, run, force)
+            click.echo(f"run {run}: task {task.name}, seed {task.seed}, {sum(map(len, task.edges))} options, "
+                       f"{task.avi.rounds} rounds, {n_workers or 'inline'} workers, store {store.root}"
+                       + (" (resuming)" if offset else ""))
+            scheduler = Scheduler(store, run, factory, clock_offset=offset,
+                                  on_event=progress_printer(click.echo, sys.stdout.isatty()))
+            try:
+                table = AAVI(task, store, scheduler, click.echo).run()
+            except KeyboardInterrupt:
+                scheduler.close(cancel=True)
+                store.set_status(run, "interrupted")
+                click.echo(f"\ninterrupted; resume with: avi-orch resume {run} --store {store.root}", err=True)
+                sys.exit(130)
+            except JobFailed as exc:
+                scheduler.close(cancel=True)
+                store.set_status(run, "failed")
+                click.echo(exc.error, err=True)
+                _fail(str(exc))
+            scheduler.close()
+            store.set_status(run, "done")
+    except (RunError, StoreError) as exc:
+        _fail(str(exc))
+    click.echo("")
+    click.echo(format_table(evaluation_summary(table)))
+
+
+@main.command()
+@click.argument("task_file", type=click.Path(dir_okay=False))
+@store_option
+@click.option("--name", help="Run name (default: the task's name). An existing run with this name resumes.")
+@click.option("--workers", type=int, help="Worker processes (default: one per core; 0 runs jobs inline).")
+@click.option("--seed", type=int, help="Override the task's seed.")
+@click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
+def run(task_file: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
+        force: bool) -> None:
+    """Run TASK_FILE with A-AVI (running it again resumes)."""
+    try:
+        load_task(task_file)
+    except TaskError as exc:
+        _fail(str(exc))
+    _execute(Path(task_file).read_text(), task_file, store_path, name, workers, seed, force)
+
+
+@main.command()
+@click.argument("run_name")
+@store_option
+@click.option("--workers", type=int, help="Worker processes (default: one per core).")
+def resume(run_name: str, store_path: str, workers: int | None) -> None:
+    """Resume RUN_NAME from the task stored with it."""
+    try:
+        store = open_store(store_path)
+    except StoreError as exc:
+        _fail(str(exc))
+    info = store.run_info(run_name)
+    if info is None:
+        _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
+    _execute(info["task"], f"{run_name}/task.toml", store_path, run_name, workers, info["seed"], False)
+
+
+@main.command()
+@click.argument("run_name", required=False)
+@store_option
+@click.option("--table", "table_name", default="evaluations", show_default=True,
+              type=click.Choice(list(Store.TABLES)), help="Which table.")
+@click.option("--format", "fmt", default="table", show_default=True, type=click.Choice(["table", "csv", "json"]))
+def results(run_name: str | None, store_path: str, table_name: str, fmt: str) -> None:
+    """Print a results table (of RUN_NAME, or of every run)."""
+    try:
+        store = open_store(store_path)
+        if run_name and store.run_info(run_name) is None:
+            _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
+        df = store.table(table_name, run=run_name)
+    except StoreError as exc:
+        _fail(str(exc))
+    click.echo(format_table(df, fmt))
+
+
+@main.command()
+@store_option
+def runs(store_path: str) -> None:
+    """List the runs in the store."""
+    try:
+        store = open_store(store_path)
+    except StoreError as exc:
+        _fail(str(exc))
+    click.echo(format_table(store.table("runs")))
+
+
+@main.command()
+@click.argument("task_file", type=click.Path(dir_okay=False))
+def check(task_file: str) -> None:
+    """Validate TASK_FILE and print its regions and edges."""
+    try:
+        task = load_task(task_file)
+    except TaskError as exc:
+        _fail(str(exc))
+    names = task.regions.names
+    click.echo(f"{task.name}: {len(names)} regions, {sum(map(len, task.edges))} options; "
+               f"initial {names[task.initial]}, goal {names[task.goal]}")
+    for q, out in enumerate(task.edges):
+        click.echo(f"  {names[q]} -> {', '.join(names[t] for t in out) or '(sink)'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,11 @@
+"""Environments. Importing this package registers ``avi_orch/Rooms-v0`` with Gymnasium."""
+
+from gymnasium.envs.registration import register, registry
+
+from avi_orch.envs.layouts import BUILTIN_LAYOUTS, Layout, builtin_layout
+from avi_orch.envs.rooms import RoomsEnv, RoomsGeometry
+
+if "avi_orch/Rooms-v0" not in registry:
+    register(id="avi_orch/Rooms-v0", entry_point="avi_orch.envs.rooms:RoomsEnv")
+
+__all__ = ["BUILTIN_LAYOUTS", "Layout", "RoomsEnv", "RoomsGeometry", "builtin_layout"]

@@ -1,0 +1,184 @@
+"""Rooms dynamics (facts §1.6-1.7): a vectorised stepper and a Gymnasium env.
+
+``RoomsGeometry.step`` moves B states at once in numpy; it is the learners' hot
+path. ``RoomsEnv`` is the single-episode final-task environment
+(``avi_orch/Rooms-v0``) built on the same stepper.
+
+Deliberate differences from the reference code:
+
+* Q4: a blocked move is always a failure. The reference teleports the agent to
+  the illegal end point; when that point lies inside a door the ADP counted it
+  as a success. Here ``step`` returns ``blocked`` and callers treat it as a
+  crash whatever region the end point lies in.
+* Reward 1 (the paper's R ∈ [0, 1]) on entering the goal, not the code's 10.
+* Speeds are clipped to [-1, 1] so one step can never jump a 2-thick wall,
+  whatever a policy outputs (the reference relies on the tanh output).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from avi_orch.envs.layouts import Layout, builtin_layout
+
+ACTION_LOW = np.array([-1.0, -np.pi / 2])
+ACTION_HIGH = np.array([1.0, np.pi / 2])
+
+
+class RoomsGeometry:
+    """Legality and the move test of facts §1.7, vectorised over a batch of states."""
+
+    def __init__(self, layout: Layout) -> None:
+        self.layout = layout
+        self.rows, self.cols = layout.rows, layout.cols
+        self.partition = layout.partition
+        self.room = layout.room_size
+        self.door_lo, self.door_hi = layout.door_span
+        self.door_down = np.zeros((self.rows, self.cols), dtype=bool)  # door (a,b)-(a+1,b)
+        self.door_right = np.zeros((self.rows, self.cols), dtype=bool)  # door (a,b)-(a,b+1)
+        for door in layout.doors:
+            (a, b), (c, _d) = sorted(door)
+            (self.door_down if c == a + 1 else self.door_right)[a, b] = True
+        self.obstacles = np.array(layout.obstacles, dtype=float).reshape(-1, 2, 2)
+
+    def _split(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Partition index (float) and the position relative to it."""
+        cell = np.floor(s * (1.0 / self.partition))
+        return cell, s - self.partition * cell
+
+    def _legal(self, s: np.ndarray, cell: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        lo, hi, r = self.door_lo, self.door_hi, self.room
+        c0, c1 = cell[:, 0], cell[:, 1]
+        valid = (s[:, 0] >= 0) & (s[:, 1] >= 0) & (c0 < self.rows) & (c1 < self.cols)
+        a = np.clip(c0, 0, self.rows - 1).astype(np.intp)
+        b = np.clip(c1, 0, self.cols - 1).astype(np.intp)
+        p0, p1 = rel[:, 0], rel[:, 1]
+        in_room = (p0 <= r) & (p1 <= r)
+        in_down = (p0 > r) & (p1 >= lo) & (p1 <= hi) & self.door_down[a, b]
+        in_right = (p1 > r) & (p0 >= lo) & (p0 <= hi) & self.door_right[a, b]
+        return valid & (in_room | in_down | in_right)
+
+    def legal(self, s: np.ndarray) -> np.ndarray:
+        """Whether each point of ``s`` (B, 2) is free space (facts §1.7)."""
+        return self._legal(s, *self._split(s))
+
+    def in_obstacle(self, s: np.ndarray) -> np.ndarray:
+        if not len(self.obstacles):
+            return np.zeros(len(s), dtype=bool)
+        lo, hi = self.obstacles[:, 0], self.obstacles[:, 1]
+        return ((s[:, None, :] >= lo) & (s[:, None, :] <= hi)).all(-1).any(-1)
+
+    def blocked(self, s1: np.ndarray, s2: np.ndarray) -> np.ndarray:
+        """The move test: True where the move s1 → s2 collides (facts §1.7).
+
+        Evaluated on the whole batch at once (no per-case subsets): cheaper
+        than gathering the few room↔door moves for batches of this size.
+        """
+        cell1, rel1 = self._split(s1)
+        cell2, rel2 = self._split(s2)
+        bad = ~self._legal(s2, cell2, rel2)
+        if len(self.obstacles):
+            bad |= self.in_obstacle(s2)
+        room1 = (rel1[:, 0] <= self.room) & (rel1[:, 1] <= self.room)
+        room2 = (rel2[:, 0] <= self.room) & (rel2[:, 1] <= self.room)
+        mixed = room1 != room2
+        if not mixed.any():
+            return bad
+        # One end point r lies in a room, the other d in a door band: the
+        # segment must cross the wall face through the opening.
+        first_in_room = room1[:, None]
+        r = np.where(first_in_room, s1, s2)
+        d = np.where(first_in_room, s2, s1)
+        d_cell = np.where(first_in_room, cell2, cell1)
+        r_cell = np.where(first_in_room, cell1, cell2)
+        axis0 = np.where(first_in_room[:, 0], rel2[:, 0], rel1[:, 0]) > self.room  # door crosses axis 0
+        on = np.where(axis0, 0, 1)  # the axis whose wall face the segment crosses
+        off = 1 - on
+        rows = np.arange(len(s1))
+        dc = d_cell[rows, on]
+        face = self.partition * np.where(r_cell[rows, on] == dc, dc, dc + 1) + np.where(
+            r_cell[rows, on] == dc, self.room, 0.0)
+        dr = d[rows, on] - r[rows, on]
+        t = (face - r[rows, on]) / np.where(dr == 0, 1.0, dr)
+        cross = r[rows, off] + t * (d[rows, off] - r[rows, off])
+        offset = cross - self.partition * d_cell[rows, off]
+        through = (offset >= self.door_lo) & (offset <= self.door_hi)
+        return bad | (mixed & ~through)
+
+    def step(self, s: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Move every state by its action (v, θ); returns (next states, blocked).
+
+        On a blocked move the next state is the illegal end point, as in the
+        reference; callers end the episode as a failure (Q4 fix).
+        """
+        v = np.clip(action[:, 0], ACTION_LOW[0], ACTION_HIGH[0])
+        theta = action[:, 1]
+        s2 = s + np.stack([v * np.cos(theta), v * np.sin(theta)], axis=1)
+        return s2, self.blocked(s, s2)
+
+
+def make_layout(layout: str | Layout | dict[str, Any]) -> Layout:
+    if isinstance(layout, Layout):
+        return layout
+    if isinstance(layout, str):
+        return builtin_layout(layout)
+    return Layout.from_dict(layout)
+
+
+class RoomsEnv(gym.Env):
+    """The final-task rooms environment (facts §1.8, first row), one episode at a time.
+
+    Start states are uniform in the 1×1 square at the centre of the initial
+    region; the episode terminates on entering the goal region (reward 1) or on
+    a collision (reward 0, a failure), and is truncated after ``horizon + 1``
+    steps (the reference's counter rule, Q6).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(
+        self,
+        layout: str | Layout | dict[str, Any] = "nine-rooms",
+        regions: Any = None,
+        initial: str | None = None,
+        goal: str | None = None,
+        horizon: int = 250,
+    ) -> None:
+        from avi_orch.regions import RegionSet, doorway_regions
+
+        self.layout = make_layout(layout)
+        self.geometry = RoomsGeometry(self.layout)
+        if regions is None:
+            regions = doorway_regions(self.layout)
+        elif not isinstance(regions, RegionSet):
+            regions = RegionSet.from_list(regions)
+        self.regions: RegionSet = regions
+        self.initial = self.regions.index(initial) if initial else 0
+        self.goal = self.regions.index(goal) if goal else len(self.regions) - 1
+        self.horizon = horizon
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64)
+        self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float64)
+        self._state = np.zeros(2)
+        self._moves = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._state = self.regions.sample_centre(self.initial, 1, self.np_random)[0]
+        self._moves = 0
+        return self._state.copy(), {"region": int(self.regions.locate(self._state[None])[0])}
+
+    def step(self, action: np.ndarray):
+        s = self._state[None]
+        s2, blocked = self.geometry.step(s, np.asarray(action, dtype=float)[None])
+        self._state = s2[0]
+        region = int(self.regions.locate(s2)[0])
+        crashed = bool(blocked[0])
+        reached = not crashed and region == self.goal and self.regions.locate(s)[0] != self.goal
+        if not crashed:
+            self._moves += 1
+        info = {"region": region, "crashed": crashed}
+        truncated = not (crashed or reached) and self._moves > self.horizon
+        return self._state.copy(), float(reached), crashed or reached, truncated, info

@@ -1,0 +1,151 @@
+"""The A-AVI pipeline (facts §4): rounds of train → estimate → plan → collect → evaluate.
+
+Each stage is a batch of jobs handed to the ``Scheduler``; each job's key is
+computed from its config and its inputs' keys before it runs, so a job whose
+output already exists in the store is skipped. That one rule gives resume
+(re-running a run redoes nothing finished), sharing between runs and option
+reuse across tasks.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict
+from typing import Any
+
+import pandas as pd
+
+from avi_orch.scheduler import Outcome, Scheduler
+from avi_orch.stages import JobSpec, option_name
+from avi_orch.store import Store, StoreError, artifact_key
+from avi_orch.task import Task
+
+Echo = Callable[[str], None]
+
+
+class RunError(RuntimeError):
+    """A run cannot start or resume as asked."""
+
+
+@contextmanager
+def run_lock(store: Store, run: str) -> Iterator[None]:
+    """One coordinator per run: a second ``avi-orch run`` on the same run is refused."""
+    path = store.root / "runs" / run / "lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunError(f"run {run!r} is already running in another process (lock {path}); "
+                           "wait for it or pick another --name") from None
+        f.write(str(os.getpid()))
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def prepare_run(store: Store, task: Task, run: str, force: bool = False) -> float:
+    """Register a new run or check that an existing one has the same task; returns elapsed seconds."""
+    info = store.run_info(run)
+    if info is None:
+        store.create_run(run, task.name, task.content_hash(), task.seed, task.source_text)
+        return 0.0
+    if info["task_hash"] != task.content_hash():
+        if not force:
+            raise RunError(f"run {run!r} was started with a different task (stored in "
+                           f"{store.root / 'runs' / run / 'task.toml'}); use a new --name, or --force to continue "
+                           "it with the changed task (stages whose inputs changed are recomputed)")
+        store.update_run_task(run, task.content_hash(), task.seed, task.source_text)
+    store.set_status(run, "running")
+    return store.elapsed(run)
+
+
+class AAVI:
+    """Builds each round's jobs from the task and the keys of the previous round's outputs."""
+
+    def __init__(self, task: Task, store: Store, scheduler: Scheduler, echo: Echo = print) -> None:
+        self.task, self.store, self.scheduler, self.echo = task, store, scheduler, echo
+        self.problem = task.problem()
+        self.names = task.regions.names
+        self.options = [(q, j, t) for q, out in enumerate(task.edges) for j, t in enumerate(out)]
+
+    def _spec(self, kind: str, config: dict[str, Any], inputs: dict[str, Any], edge: str, round_: int) -> JobSpec:
+        config = {"problem": self.problem, "seed": self.task.seed, **config}
+        key = artifact_key(kind, config, inputs)
+        refs = {k: ([self._ref(x) for x in v] if isinstance(v, list) else self._ref(v)) for k, v in inputs.items()}
+        return JobSpec(kind, key, str(self.store.root), config, refs, edge, round_)
+
+    def _ref(self, key: str | None):
+        if key is None:
+            return None
+        ref = self.store.ref(key)
+        if ref is None:
+            raise StoreError(f"input artifact {key} is not in the catalog")
+        return ref
+
+    def run(self) -> pd.DataFrame:
+        task, avi = self.task, self.task.avi
+        policies: list[str | None] = [None] * len(self.options)
+        distribution: str | None = None
+        samples = 0
+        learner = asdict(task.learner)
+        for i in range(1, avi.rounds + 1):
+            train = [
+                self._spec("train", {"source": q, "target": t, "learner": learner, "round": i,
+                                     "start_sampling": avi.start_sampling},
+                           {"policy": policies[o], "distribution": distribution},
+                           option_name(self.names, q, t), i)
+                for o, (q, j, t) in enumerate(self.options)
+            ]
+            outcomes = self.scheduler.run_batch(train)
+            policies = [s.key for s in train]
+            samples += sum(int(x.meta["samples"]) for x in outcomes)
+
+            est = self._spec("estimate", {"estimate_rollouts": avi.estimate_rollouts, "round": i,
+                                          "start_sampling": avi.start_sampling},
+                             {"policies": policies, "distribution": distribution}, "", i)
+            samples += sum(int(x.meta["samples"]) for x in self.scheduler.run_batch([est]))
+
+            plan = self._spec("plan", {"vi_sweeps": avi.vi_sweeps, "vi_tolerance": avi.vi_tolerance,
+                                       "v_min": avi.v_min, "round": i}, {"adp": est.key}, "", i)
+            self.scheduler.run_batch([plan])
+
+            if avi.alternation:
+                col = self._spec("collect", {"collect_rollouts": avi.collect_rollouts, "round": i},
+                                 {"plan": plan.key, "policies": policies, "distribution": distribution}, "", i)
+                samples += sum(int(x.meta["samples"]) for x in self.scheduler.run_batch([col]))
+                distribution = col.key
+
+            ev = self._spec("evaluate", {"episodes": task.evaluation.episodes, "samples": samples, "round": i},
+                            {"plan": plan.key, "policies": policies}, "", i)
+            self.scheduler.run_batch([ev])
+            row = self.store.read(ev.key).iloc[0]
+            self.echo(f"round {i:>2}/{avi.rounds}  samples {samples:>11,}  success {row.success_rate:.3f}  "
+                      f"return {row.discounted_return:.3f}  wall {self.scheduler.wall():6.1f}s  plan {row.plan}")
+        return self.store.table("evaluations", run=self.scheduler.run)
+
+
+def progress_printer(echo: Echo, tty: bool) -> Callable[[str, Outcome, int, int], None]:
+    """Live job progress: one overwritten line on a terminal, a line per finished training job otherwise."""
+
+    def on_event(what: str, outcome: Outcome, done: int, total: int) -> None:
+        spec = outcome.spec
+        if spec.kind != "train":
+            return
+        text = f"  round {spec.round} train {done}/{total} {what:6} {spec.edge}"
+        if tty:
+            end = "\n" if done == total else ""
+            print("\r" + text.ljust(78), end=end, flush=True)
+        elif done == total or what == "done":
+            echo(text)
+
+    return on_event
+
+
+def default_run_name(task: Task) -> str:
+    return task.name if task.seed == 0 else f"{task.name}-seed{task.seed}"

@@ -1,0 +1,110 @@
+"""Value iteration on the abstract decision process (facts §4.4).
+
+The ADP has one state per region plus a dummy "none" state (index K) for
+timeouts outside regions and crashes. Options are flattened: option o leaves
+region ``source[o]`` (it is that region's ``j[o]``-th out-edge) with reward
+``R[o]`` and discounted transition weights ``P[o, k]`` (γ^steps folded in).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from avi_orch.regions import Edges
+
+
+@dataclass
+class ADP:
+    """Estimated abstract decision process; rows of P and R are options in (source, j) order."""
+
+    source: np.ndarray  # (O,) region index
+    j: np.ndarray  # (O,) out-edge index within the source region
+    target: np.ndarray  # (O,)
+    P: np.ndarray  # (O, K + 1) discounted transition weights; column K is "none"
+    R: np.ndarray  # (O,)
+
+    @property
+    def n_states(self) -> int:
+        return self.P.shape[1]
+
+    @classmethod
+    def empty(cls, edges: Edges) -> ADP:
+        src = np.array([q for q, out in enumerate(edges) for _ in out], dtype=np.int64)
+        j = np.array([i for out in edges for i in range(len(out))], dtype=np.int64)
+        tgt = np.array([t for out in edges for t in out], dtype=np.int64)
+        return cls(src, j, tgt, np.zeros((len(src), len(edges) + 1)), np.zeros(len(src)))
+
+    def to_frame(self, names: list[str]) -> pd.DataFrame:
+        """Long format: one row per (option, successor) with a non-zero weight, plus the reward."""
+        labels = [*names, "none"]
+        rows = []
+        for o in range(len(self.source)):
+            nz = np.nonzero(self.P[o])[0]
+            for k in nz if len(nz) else [len(names)]:
+                rows.append((labels[self.source[o]], int(self.j[o]), labels[self.target[o]], labels[k],
+                             float(self.P[o, k]), float(self.R[o])))
+        return pd.DataFrame(rows, columns=["source", "option", "target", "successor", "probability", "reward"])
+
+    @classmethod
+    def from_frame(cls, df: pd.DataFrame, names: list[str], edges: Edges) -> ADP:
+        adp = cls.empty(edges)
+        index = {n: i for i, n in enumerate([*names, "none"])}
+        row_of = {(int(q), int(j)): o for o, (q, j) in enumerate(zip(adp.source, adp.j, strict=True))}
+        for rec in df.itertuples(index=False):
+            o = row_of[(index[rec.source], int(rec.option))]
+            adp.P[o, index[rec.successor]] = rec.probability
+            adp.R[o] = rec.reward
+        return adp
+
+
+def q_values(adp: ADP, values: np.ndarray) -> np.ndarray:
+    return adp.R + adp.P @ values
+
+
+def region_max(adp: ADP, q: np.ndarray, v_min: float) -> np.ndarray:
+    """V(i) = max(v_min, max over i's options of q); 0 for regions without options."""
+    best = np.full(adp.n_states, -np.inf)
+    np.maximum.at(best, adp.source, q)
+    return np.where(np.isneginf(best), 0.0, np.maximum(best, v_min))
+
+
+def value_iteration(adp: ADP, sweeps: int = 500, v_min: float = -1.0, tolerance: float = 0.0) -> tuple[np.ndarray, int]:
+    """Synchronous sweeps from V = 0; stops early when the sup-norm change is ≤ tolerance (> 0).
+
+    ``tolerance = 0`` is the reference's fixed 500 sweeps.
+    """
+    values = np.zeros(adp.n_states)
+    for sweep in range(1, sweeps + 1):
+        new = region_max(adp, q_values(adp, values), v_min)
+        change = np.abs(new - values).max()
+        values = new
+        if tolerance > 0 and change <= tolerance:
+            return values, sweep
+    return values, sweeps
+
+
+def greedy_policy(adp: ADP, values: np.ndarray) -> np.ndarray:
+    """π(i) = the first option of i attaining the maximum Q (ties → lowest j); -1 without options."""
+    q = q_values(adp, values)
+    policy = np.full(adp.n_states, -1)
+    best = np.full(adp.n_states, -np.inf)
+    for o in range(len(q)):  # options are in (source, j) order, so strict > keeps the lowest j
+        if q[o] > best[adp.source[o]]:
+            best[adp.source[o]] = q[o]
+            policy[adp.source[o]] = adp.j[o]
+    return policy
+
+
+def plan_path(policy: np.ndarray, edges: Edges, start: int) -> list[int]:
+    """Regions visited by following the plan from ``start`` until a sink or a repeat."""
+    path, seen = [start], {start}
+    while policy[path[-1]] >= 0:
+        nxt = edges[path[-1]][policy[path[-1]]]
+        path.append(nxt)
+        if nxt in seen:
+            break
+        seen.add(nxt)
+    return path

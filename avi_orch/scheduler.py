@@ -1,0 +1,181 @@
+"""Running jobs: executors and the scheduler that skips, submits, retries and records them.
+
+The executor is any ``concurrent.futures.Executor``: a local process pool by
+default (spawn start method, safe with torch and MuJoCo; one BLAS/torch thread
+per worker), ``InlineExecutor`` for debugging, or a Dask client's executor.
+
+A job is done when its output artifact exists in the catalog and its checksum
+verifies (Luigi's "complete" rule); such a job is not run again, which is also
+how a resumed run skips finished work and how a run reuses another's options.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from typing import Any
+
+from avi_orch.stages import JobResult, JobSpec, execute
+from avi_orch.store import Store
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
+               "VECLIB_MAXIMUM_THREADS")
+
+
+def pin_threads() -> None:
+    """One BLAS and one torch thread per worker: workers already run in parallel."""
+    for var in THREAD_VARS:
+        os.environ[var] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+
+
+class InlineExecutor(Executor):
+    """Runs each job in the calling process at submit time (``--workers 0``)."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as exc:
+            future.set_exception(exc)
+        return future
+
+
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    # Children inherit the environment at spawn, before they import numpy.
+    for var in THREAD_VARS:
+        os.environ[var] = "1"
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=pin_threads)
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+class JobFailed(RuntimeError):
+    def __init__(self, spec: JobSpec, error: str) -> None:
+        last = error.strip().splitlines()[-1] if error.strip() else "unknown error"
+        super().__init__(f"job {spec.kind} {spec.edge or ''} (round {spec.round}, key {spec.key[:12]}) failed "
+                         f"after {spec.attempt} attempts: {last}")
+        self.spec, self.error = spec, error
+
+
+@dataclass
+class Outcome:
+    spec: JobSpec
+    cached: bool
+    meta: dict[str, Any]
+
+
+class Scheduler:
+    """Runs batches of independent jobs for one run and records everything in the store."""
+
+    def __init__(self, store: Store, run: str, executor_factory: Callable[[], Executor], max_attempts: int = 3,
+                 clock_offset: float = 0.0, on_event: Callable[[str, Outcome, int, int], None] | None = None) -> None:
+        self.store, self.run = store, run
+        self.executor_factory = executor_factory
+        self.executor: Executor | None = None
+        self.max_attempts = max_attempts
+        self.t0 = time.time() - clock_offset
+        self.on_event = on_event
+
+    def wall(self) -> float:
+        return time.time() - self.t0
+
+    def _executor(self) -> Executor:
+        if self.executor is None:
+            self.executor = self.executor_factory()
+        return self.executor
+
+    def close(self, cancel: bool = False) -> None:
+        if self.executor is not None:
+            self.executor.shutdown(wait=True, cancel_futures=cancel)
+            self.executor = None
+
+    def _record(self, spec: JobSpec, result: JobResult | None, status: str, error: str = "") -> None:
+        start = result.start if result else time.time()
+        end = result.end if result else time.time()
+        self.store.log_job(self.run, {
+            "run": self.run, "key": spec.key, "kind": spec.kind, "edge": spec.edge, "round": spec.round,
+            "status": status, "attempt": spec.attempt, "start": start, "end": end, "seconds": end - start,
+            "samples": int(result.meta.get("samples", 0)) if result and status == "done" else 0,
+            "worker_pid": result.pid if result else -1, "error": error[-4000:],
+        })
+
+    def _commit(self, spec: JobSpec, result: JobResult) -> None:
+        assert result.ref is not None
+        parents = []
+        for value in spec.inputs.values():
+            for ref in value if isinstance(value, list) else [value]:
+                if ref is not None:
+                    parents.append(ref.key)
+        self.store.commit(result.ref, parents, spec.config | {"stage": spec.kind}, result.meta)
+        self._record(spec, result, "done")
+        self.store.add_ref(self.run, spec.key, spec.kind, spec.edge, spec.round, self.wall())
+
+    def run_batch(self, specs: Sequence[JobSpec]) -> list[Outcome]:
+        """Run independent jobs; returns their outcomes in input order (cached ones included)."""
+        outcomes: dict[str, Outcome] = {}
+        pending: list[JobSpec] = []
+        for spec in specs:
+            if self.store.verified(spec.key) is not None:
+                self.store.add_ref(self.run, spec.key, spec.kind, spec.edge, spec.round, self.wall())
+                outcomes[spec.key] = Outcome(spec, True, self.store.meta(spec.key))
+                self._event("cached", outcomes[spec.key], len(outcomes), len(specs))
+            else:
+                pending.append(spec)
+        futures: dict[Future, JobSpec] = {}
+        try:
+            for spec in pending:
+                futures[self._executor().submit(execute, spec)] = spec
+            while futures:
+                done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    spec = futures.pop(fut)
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool:
+                        self._crashed(spec, "worker process died (BrokenProcessPool)", futures)
+                        continue
+                    if result.ref is None:
+                        self._record(spec, result, "failed", result.error)
+                        self._retry(spec, result.error, futures)
+                        continue
+                    self._commit(spec, result)
+                    outcomes[spec.key] = Outcome(spec, False, result.meta)
+                    self._event("done", outcomes[spec.key], len(outcomes), len(specs))
+        except KeyboardInterrupt:
+            for fut, spec in futures.items():
+                fut.cancel()
+                self._record(spec, None, "interrupted", "interrupted by the user")
+            raise
+        return [outcomes[s.key] for s in specs]
+
+    def _event(self, what: str, outcome: Outcome, done: int, total: int) -> None:
+        if self.on_event is not None:
+            self.on_event(what, outcome, done, total)
+
+    def _retry(self, spec: JobSpec, error: str, futures: dict[Future, JobSpec]) -> None:
+        if spec.attempt >= self.max_attempts:
+            raise JobFailed(spec, error)
+        spec.attempt += 1
+        futures[self._executor().submit(execute, spec)] = spec
+
+    def _crashed(self, spec: JobSpec, error: str, futures: dict[Future, JobSpec]) -> None:
+        """A dead worker breaks the whole pool: rebuild it and resubmit every job that was in flight."""
+        self._record(spec, None, "failed", error)
+        in_flight = list(futures.values())
+        futures.clear()
+        self.close(cancel=True)
+        print(f"avi-orch: {error}; rebuilding the process pool", file=sys.stderr)
+        self._retry(spec, error, futures)
+        for other in in_flight:
+            futures[self._executor().submit(execute, other)] = other

@@ -1,0 +1,259 @@
+"""The A-AVI stages as jobs (facts §4.2): train, estimate, plan, collect, evaluate.
+
+Each job is a ``JobSpec``: a kind, the key of the artifact it produces, a
+JSON config and the refs of its input artifacts. ``execute`` runs in a worker
+process: it reads its inputs (checksums verified), computes, writes its one
+output payload atomically and returns metadata. It never touches the catalog.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import traceback
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from avi_orch.envs.layouts import Layout
+from avi_orch.envs.rooms import RoomsGeometry
+from avi_orch.learners.ars import ARSConfig, train_ars
+from avi_orch.learners.policy import MLPPolicy
+from avi_orch.planning import ADP, greedy_policy, plan_path, value_iteration
+from avi_orch.regions import NONE, RegionSet
+from avi_orch.rollouts import option_rollouts, task_rollouts
+from avi_orch.store import ArtifactRef, read_payload, write_payload
+
+ACTION_SCALE = np.array([1.0, np.pi / 2])
+
+
+@dataclass
+class JobSpec:
+    kind: str  # train | estimate | plan | collect | evaluate
+    key: str
+    root: str
+    config: dict[str, Any]
+    inputs: dict[str, Any] = field(default_factory=dict)  # name -> ArtifactRef | list[ArtifactRef] | None
+    edge: str = ""
+    round: int = 0
+    attempt: int = 1
+
+    @property
+    def seed(self) -> np.random.SeedSequence:
+        """Every random stream derives from the task seed and the job's identity (fixes Q16)."""
+        return np.random.SeedSequence([int(self.config["seed"]), int(self.key[:16], 16)])
+
+
+@dataclass
+class JobResult:
+    key: str
+    ref: ArtifactRef | None
+    meta: dict[str, Any]
+    pid: int
+    start: float
+    end: float
+    error: str = ""
+
+
+class Problem:
+    """The environment, regions and graph a job works in, rebuilt from its config."""
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        self.layout = Layout.from_dict({k: v for k, v in spec["layout"].items() if k != "name"})
+        self.geometry = RoomsGeometry(self.layout)
+        self.regions = RegionSet.from_list(spec["regions"], initial=spec["initial"], goal=spec["goal"])
+        self.edges: list[list[int]] = spec["edges"]
+        self.gamma: float = spec["gamma"]
+        self.horizon: int = spec["horizon"]
+        self.option_horizon: int = spec["option_horizon"]
+        self.options = [(q, j, t) for q, out in enumerate(self.edges) for j, t in enumerate(out)]
+
+
+@lru_cache(maxsize=8)
+def _problem(blob: str) -> Problem:
+    return Problem(json.loads(blob))
+
+
+def problem_of(config: dict[str, Any]) -> Problem:
+    return _problem(json.dumps(config["problem"], sort_keys=True))
+
+
+def option_name(names: list[str], q: int, t: int) -> str:
+    return f"{names[q]}->{names[t]}"
+
+
+class StartStates:
+    """Sampling start states from D_q (facts §4.1): uniform over stored states, else the region's sampler."""
+
+    def __init__(self, problem: Problem, distribution: pd.DataFrame | None, mode: str) -> None:
+        self.problem, self.mode = problem, mode
+        self.states: dict[int, np.ndarray] = {}
+        if distribution is not None and len(distribution):
+            index = {n: i for i, n in enumerate(problem.regions.names)}
+            for name, group in distribution.groupby("region", sort=False):
+                self.states[index[name]] = group[["s0", "s1"]].to_numpy()
+
+    def sampler(self, region: int):
+        stored = self.states.get(region)
+
+        def sample(n: int, rng: np.random.Generator) -> np.ndarray:
+            if stored is not None and len(stored):
+                return stored[rng.integers(len(stored), size=n)]
+            return self.problem.regions.sample(region, n, rng, self.mode)
+
+        return sample
+
+
+def _load(root: str, ref: ArtifactRef | None) -> Any:
+    return None if ref is None else read_payload(root, ref)
+
+
+def _policies(spec: JobSpec) -> list[MLPPolicy]:
+    return [MLPPolicy.from_state_dict(_load(spec.root, ref)) for ref in spec.inputs["policies"]]
+
+
+# ----------------------------------------------------------------------------- stages
+
+def train(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
+    """Continue ARS training of one edge's option from D_source (facts §4.2 step 2)."""
+    cfg = spec.config
+    problem = problem_of(cfg)
+    rng = np.random.default_rng(spec.seed)
+    learner = ARSConfig(**{**cfg["learner"], "hidden": tuple(cfg["learner"]["hidden"])})
+    previous = _load(spec.root, spec.inputs.get("policy"))
+    if previous is None:
+        policy = MLPPolicy.initial((2, *learner.hidden, 2), ACTION_SCALE, rng)
+    else:
+        policy = MLPPolicy.from_state_dict(previous)
+    starts = StartStates(problem, _load(spec.root, spec.inputs.get("distribution")), cfg["start_sampling"])
+    q, t = cfg["source"], cfg["target"]
+    policy, samples = train_ars(policy, learner, problem.geometry, problem.regions, q, t, starts.sampler(q),
+                                rng, problem.option_horizon, problem.gamma)
+    return policy.state_dict(), {"samples": samples}
+
+
+def estimate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
+    """Estimate P and R of every option from rollouts started in D (facts §4.3)."""
+    cfg = spec.config
+    problem = problem_of(cfg)
+    rng = np.random.default_rng(spec.seed)
+    policies = _policies(spec)
+    starts = StartStates(problem, _load(spec.root, spec.inputs.get("distribution")), cfg["start_sampling"])
+    adp = ADP.empty(problem.edges)
+    n, k_none, samples = cfg["estimate_rollouts"], len(problem.regions), 0
+    goal = problem.regions.goal
+    for o, (q, _, t) in enumerate(problem.options):
+        pol = policies[o]
+        ro = option_rollouts(problem.geometry, problem.regions, q, problem.regions.regions[t].centre, pol,
+                             pol.theta[None], starts.sampler(q)(2 * n, rng), problem.option_horizon)
+        samples += ro.total_steps
+        weight = problem.gamma ** ro.steps
+        # first n rollouts estimate R (reward 1 on entering the global goal), the next n estimate P
+        adp.R[o] = np.where(ro.final_region[:n] == goal, problem.gamma ** (ro.steps[:n] - 1), 0.0).mean()
+        succ = np.where(ro.final_region[n:] == NONE, k_none, ro.final_region[n:])
+        np.add.at(adp.P[o], succ, weight[n:] / n)
+    df = adp.to_frame(problem.regions.names)
+    df.insert(0, "iteration", spec.round)
+    return df, {"samples": samples}
+
+
+def plan(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
+    """Value iteration on the estimated ADP and the greedy high-level policy (facts §4.4)."""
+    cfg = spec.config
+    problem = problem_of(cfg)
+    adp = ADP.from_frame(_load(spec.root, spec.inputs["adp"]), problem.regions.names, problem.edges)
+    values, sweeps = value_iteration(adp, cfg["vi_sweeps"], cfg["v_min"], cfg["vi_tolerance"])
+    policy = greedy_policy(adp, values)
+    path = set(plan_path(policy, problem.edges, problem.regions.initial))
+    names = problem.regions.names
+    df = pd.DataFrame({
+        "iteration": spec.round,
+        "region": names,
+        "value": values[:-1],
+        "option": policy[:-1],
+        "target": [names[problem.edges[q][policy[q]]] if policy[q] >= 0 else "" for q in range(len(names))],
+        "on_plan": [q in path for q in range(len(names))],
+        "sweeps": sweeps,
+    })
+    return df, {"samples": 0}
+
+
+def collect(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
+    """Walk the plan and add the states where options arrive to D (facts §4.6, steps 4-5)."""
+    cfg = spec.config
+    problem = problem_of(cfg)
+    rng = np.random.default_rng(spec.seed)
+    policies = _policies(spec)
+    choice = _load(spec.root, spec.inputs["plan"])["option"].to_numpy()
+    old = _load(spec.root, spec.inputs.get("distribution"))
+    names = problem.regions.names
+    option_index = {(q, j): o for o, (q, j, _) in enumerate(problem.options)}
+    visited = {q for q in range(len(names)) if not problem.edges[q]}
+    new: dict[int, np.ndarray] = {}
+    cur, samples = problem.regions.initial, 0
+    while cur not in visited:
+        j = int(choice[cur])
+        target = problem.edges[cur][j]
+        pol = policies[option_index[(cur, j)]]
+        if cur in new and len(new[cur]):
+            starts = new[cur][rng.integers(len(new[cur]), size=cfg["collect_rollouts"])]
+        else:
+            starts = problem.regions.sample_centre(cur, cfg["collect_rollouts"], rng)
+        ro = option_rollouts(problem.geometry, problem.regions, cur, problem.regions.regions[target].centre,
+                             pol, pol.theta[None], starts, problem.option_horizon)
+        samples += ro.total_steps
+        arrived = ro.final_states[ro.final_region == target]
+        new[target] = np.concatenate([new.get(target, np.empty((0, 2))), arrived])
+        visited.add(cur)
+        cur = target
+    rows = [pd.DataFrame({"region": names[q], "s0": s[:, 0], "s1": s[:, 1], "added": spec.round})
+            for q, s in new.items() if len(s)]
+    df = pd.concat(([old] if old is not None else []) + rows, ignore_index=True) if rows or old is not None \
+        else pd.DataFrame({"region": pd.Series(dtype=str), "s0": pd.Series(dtype=float),
+                           "s1": pd.Series(dtype=float), "added": pd.Series(dtype=np.int64)})
+    return df, {"samples": samples, "added": int(sum(len(s) for s in new.values()))}
+
+
+def evaluate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
+    """Run the hierarchical policy on the real task with its own seeded episodes (not counted)."""
+    cfg = spec.config
+    problem = problem_of(cfg)
+    rng = np.random.default_rng(spec.seed)
+    policies = _policies(spec)
+    plan_df = _load(spec.root, spec.inputs["plan"])
+    option_index = {(q, j): o for o, (q, j, _) in enumerate(problem.options)}
+    choice = np.array([option_index.get((q, int(j)), -1) for q, j in enumerate(plan_df["option"])])
+    starts = problem.regions.sample_centre(problem.regions.initial, cfg["episodes"], rng)
+    ro = task_rollouts(problem.geometry, problem.regions, policies, choice, starts, problem.horizon)
+    path = plan_path(plan_df["option"].to_numpy(), problem.edges, problem.regions.initial)
+    df = pd.DataFrame([{
+        "iteration": spec.round,
+        "samples": int(cfg["samples"]),
+        "success_rate": float(ro.reached.mean()),
+        "discounted_return": float(ro.discounted_return(problem.gamma).mean()),
+        "crash_rate": float(ro.crashed.mean()),
+        "episodes": int(cfg["episodes"]),
+        "plan": " -> ".join(problem.regions.names[q] for q in path),
+        "estimated_value": float(plan_df["value"].iloc[problem.regions.initial]),
+    }])
+    return df, {"samples": 0}
+
+
+STAGES = {"train": train, "estimate": estimate, "plan": plan, "collect": collect, "evaluate": evaluate}
+OUTPUT_KIND = {"train": "policy", "estimate": "adp", "plan": "plan", "collect": "distribution",
+               "evaluate": "evaluation"}
+
+
+def execute(spec: JobSpec) -> JobResult:
+    """Worker entry point: run one job and write its payload; errors come back as text."""
+    start = time.time()
+    try:
+        payload, meta = STAGES[spec.kind](spec)
+        ref = write_payload(spec.root, OUTPUT_KIND[spec.kind], spec.key, payload)
+        return JobResult(spec.key, ref, meta, os.getpid(), start, time.time())
+    except Exception:
+        return JobResult(spec.key, None, {}, os.getpid(), start, time.time(), traceback.format_exc())

@@ -1,0 +1,42 @@
+import subprocess
+import sys
+
+from click.testing import CliRunner
+
+from avi_orch.cli import main
+
+from .conftest import JOBS
+
+
+def test_bad_task_fails_before_any_job(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[avi]\nrounds = 0\n')
+    result = CliRunner().invoke(main, ["run", str(bad), "--store", str(tmp_path / "store")])
+    assert result.exit_code == 2
+    assert "avi.rounds: must be positive" in result.output
+    assert not (tmp_path / "store").exists()
+
+
+def test_check_lists_edges():
+    result = CliRunner().invoke(main, ["check", str(JOBS / "nine_rooms.toml")])
+    assert result.exit_code == 0 and "18 options" in result.output
+
+
+def test_run_results_and_runs_commands(tmp_path):
+    store = str(tmp_path / "s")
+    cmd = [sys.executable, "-m", "avi_orch.cli", "run", str(JOBS / "four_rooms_tiny.toml"), "--store", store,
+           "--workers", "2"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "round  3/3" in out.stdout
+    runner = CliRunner()
+    res = runner.invoke(main, ["results", "four-rooms-tiny", "--store", store, "--format", "csv"])
+    assert res.exit_code == 0 and res.output.splitlines()[0].startswith("run,iteration,samples,success_rate")
+    assert "four-rooms-tiny" in runner.invoke(main, ["runs", "--store", store]).output
+    # the same command again resumes: nothing is recomputed
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "(resuming)" in again.stdout
+    changed = tmp_path / "changed.toml"
+    changed.write_text((JOBS / "four_rooms_tiny.toml").read_text().replace("episodes = 100", "episodes = 50"))
+    refused = runner.invoke(main, ["run", str(changed), "--store", store])
+    assert refused.exit_code == 2 and "different task" in refused.output

@@ -1,0 +1,73 @@
+import os
+
+import pandas as pd
+import pytest
+import torch
+
+from avi_orch.store import ChecksumError, Store, artifact_key, read_payload, write_payload
+
+
+def test_key_depends_on_content_not_on_names():
+    k1 = artifact_key("train", {"a": 1, "b": [1, 2]}, {"policy": None})
+    assert k1 == artifact_key("train", {"b": [1, 2], "a": 1}, {"policy": None})
+    assert k1 != artifact_key("train", {"a": 2, "b": [1, 2]}, {"policy": None})
+    assert k1 != artifact_key("estimate", {"a": 1, "b": [1, 2]}, {"policy": None})
+    assert k1 != artifact_key("train", {"a": 1, "b": [1, 2]}, {"policy": "abc"})
+
+
+def test_atomic_write_leaves_no_temporary_file(tmp_path):
+    store = Store(tmp_path)
+    ref = write_payload(tmp_path, "adp", "k" * 32, pd.DataFrame({"x": [1, 2, 3]}))
+    assert (tmp_path / ref.path).exists()
+    assert list((tmp_path / "tmp").iterdir()) == []
+    store.commit(ref, [], {"c": 1}, {"samples": 5})
+    assert store.verified(ref.key) == ref
+    assert store.read(ref.key)["x"].tolist() == [1, 2, 3]
+    assert store.meta(ref.key) == {"samples": 5}
+
+
+def test_failed_write_leaves_nothing_in_place(tmp_path, monkeypatch):
+    Store(tmp_path)
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(OSError):
+        write_payload(tmp_path, "adp", "q" * 32, pd.DataFrame({"x": [1]}))
+    assert not list((tmp_path / "objects").rglob("*.parquet"))
+
+
+def test_checksum_mismatch_is_detected_and_quarantined(tmp_path):
+    store = Store(tmp_path)
+    ref = write_payload(tmp_path, "policy", "p" * 32, {"w": torch.ones(3)})
+    store.commit(ref, [], {}, {})
+    path = tmp_path / ref.path
+    data = bytearray(path.read_bytes())
+    data[-5] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(ChecksumError):
+        read_payload(tmp_path, ref)
+    assert store.verified(ref.key) is None  # quarantined and forgotten: its job will run again
+    assert store.ref(ref.key) is None
+    assert len(list((tmp_path / "quarantine").iterdir())) == 1
+
+
+def test_torch_payloads_load_weights_only(tmp_path):
+    Store(tmp_path)
+    ref = write_payload(tmp_path, "policy", "w" * 32, {"w": torch.arange(4.0)})
+    assert torch.equal(read_payload(tmp_path, ref)["w"], torch.arange(4.0))
+
+
+def test_lookup_by_key_and_tables(tmp_path):
+    store = Store(tmp_path)
+    store.create_run("r1", "task", "h", 0, "name = 'task'")
+    ev = pd.DataFrame([{"iteration": 1, "samples": 10, "success_rate": 0.5, "discounted_return": 0.3}])
+    ref = write_payload(tmp_path, "evaluation", "e" * 32, ev)
+    store.commit(ref, [], {}, {})
+    store.add_ref("r1", ref.key, "evaluate", "", 1, 12.5)
+    table = store.table("evaluations")
+    assert table[["run", "iteration", "samples", "success_rate", "wall_seconds"]].values.tolist() == [
+        ["r1", 1, 10, 0.5, 12.5]]
+    assert store.table("runs")["run"].tolist() == ["r1"]
+    assert store.table("catalog")["key"].tolist() == [ref.key]

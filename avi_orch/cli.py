@@ -9,7 +9,15 @@ from pathlib import Path
 
 import click
 
-from avi_orch.pipeline import AAVI, RunError, default_run_name, prepare_run, progress_printer, run_lock
+from avi_orch.pipeline import (
+    AAVI,
+    RunError,
+    default_run_name,
+    prepare_run,
+    progress_printer,
+    run_lock,
+    run_status,
+)
 from avi_orch.reports import evaluation_summary, format_table
 from avi_orch.scheduler import InlineExecutor, JobFailed, Scheduler, default_workers, process_pool
 from avi_orch.store import Store, StoreError, open_store
@@ -35,7 +43,8 @@ def _terminate(signum: int, frame: object) -> None:
 
 
 def _execute(task_text: str, origin: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
-             force: bool) -> None:
+             force: bool, job_timeout: float | None = None, checkpoint_every: int = 50,
+             max_attempts: int = 3) -> None:
     try:
         task = parse_task(task_text, origin)
     except TaskError as exc:
@@ -44,7 +53,7 @@ def _execute(task_text: str, origin: str, store_path: str, name: str | None, wor
         task = dataclasses.replace(task, seed=seed)
     run = name or default_run_name(task)
     store = Store(store_path)
-    store.clean_tmp(older_than=3600)
+    store.clean_tmp()
     n_workers = default_workers() if workers is None else workers
     factory = (lambda: InlineExecutor()) if n_workers == 0 else (lambda: process_pool(n_workers))
     signal.signal(signal.SIGTERM, _terminate)
@@ -55,7 +64,9 @@ def _execute(task_text: str, origin: str, store_path: str, name: str | None, wor
                        f"{task.avi.rounds} rounds, {n_workers or 'inline'} workers, store {store.root}"
                        + (" (resuming)" if offset else ""))
             scheduler = Scheduler(store, run, factory, clock_offset=offset,
-                                  on_event=progress_printer(click.echo, sys.stdout.isatty()))
+                                  on_event=progress_printer(click.echo, sys.stdout.isatty()),
+                                  job_timeout=job_timeout, checkpoint_every=checkpoint_every,
+                                  max_attempts=max_attempts)
             try:
                 table = AAVI(task, store, scheduler, click.echo).run()
             except KeyboardInterrupt:
@@ -76,28 +87,40 @@ def _execute(task_text: str, origin: str, store_path: str, name: str | None, wor
     click.echo(format_table(evaluation_summary(table)))
 
 
+def _execution_options(f):
+    f = click.option("--workers", type=int, help="Worker processes (default: one per core; 0 runs jobs inline).")(f)
+    f = click.option("--job-timeout", type=float, help="Seconds after which a running job is killed and retried.")(f)
+    f = click.option("--checkpoint-every", type=int, default=50, show_default=True,
+                     help="ARS iterations between within-job checkpoints (0: none).")(f)
+    f = click.option("--max-attempts", type=int, default=3, show_default=True,
+                     help="Attempts per job before the run fails.")(f)
+    return f
+
+
 @main.command()
 @click.argument("task_file", type=click.Path(dir_okay=False))
 @store_option
 @click.option("--name", help="Run name (default: the task's name). An existing run with this name resumes.")
-@click.option("--workers", type=int, help="Worker processes (default: one per core; 0 runs jobs inline).")
 @click.option("--seed", type=int, help="Override the task's seed.")
 @click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
+@_execution_options
 def run(task_file: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
-        force: bool) -> None:
+        force: bool, job_timeout: float | None, checkpoint_every: int, max_attempts: int) -> None:
     """Run TASK_FILE with A-AVI (running it again resumes)."""
     try:
         load_task(task_file)
     except TaskError as exc:
         _fail(str(exc))
-    _execute(Path(task_file).read_text(), task_file, store_path, name, workers, seed, force)
+    _execute(Path(task_file).read_text(), task_file, store_path, name, workers, seed, force, job_timeout,
+             checkpoint_every, max_attempts)
 
 
 @main.command()
 @click.argument("run_name")
 @store_option
-@click.option("--workers", type=int, help="Worker processes (default: one per core).")
-def resume(run_name: str, store_path: str, workers: int | None) -> None:
+@_execution_options
+def resume(run_name: str, store_path: str, workers: int | None, job_timeout: float | None, checkpoint_every: int,
+           max_attempts: int) -> None:
     """Resume RUN_NAME from the task stored with it."""
     try:
         store = open_store(store_path)
@@ -106,7 +129,41 @@ def resume(run_name: str, store_path: str, workers: int | None) -> None:
     info = store.run_info(run_name)
     if info is None:
         _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
-    _execute(info["task"], f"{run_name}/task.toml", store_path, run_name, workers, info["seed"], False)
+    _execute(info["task"], f"{run_name}/task.toml", store_path, run_name, workers, info["seed"], False,
+             job_timeout, checkpoint_every, max_attempts)
+
+
+@main.command()
+@click.argument("run_name")
+@store_option
+def status(run_name: str, store_path: str) -> None:
+    """Rounds done and jobs done, running, failed and pending for RUN_NAME."""
+    try:
+        store = open_store(store_path)
+        report = run_status(store, run_name)
+    except (StoreError, RunError) as exc:
+        _fail(str(exc))
+    click.echo(report)
+
+
+@main.command()
+@store_option
+@click.option("--yes", is_flag=True, help="Really delete (the default is a dry run that only lists).")
+def gc(store_path: str, yes: bool) -> None:
+    """Remove artifacts that no run references (a dry run unless --yes)."""
+    try:
+        store = open_store(store_path)
+    except StoreError as exc:
+        _fail(str(exc))
+    orphans = store.unreferenced()
+    for row in orphans.itertuples():
+        click.echo(f"{row.kind:12} {row.key}  {row.bytes:>10,} B  {row.path}")
+    total = int(orphans["bytes"].sum()) if len(orphans) else 0
+    if yes:
+        store.delete(orphans["key"].tolist())
+        click.echo(f"removed {len(orphans)} unreferenced artifacts ({total:,} bytes)")
+    else:
+        click.echo(f"{len(orphans)} unreferenced artifacts ({total:,} bytes); run with --yes to remove them")
 
 
 @main.command()

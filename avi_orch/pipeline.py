@@ -149,3 +149,42 @@ def progress_printer(echo: Echo, tty: bool) -> Callable[[str, Outcome, int, int]
 
 def default_run_name(task: Task) -> str:
     return task.name if task.seed == 0 else f"{task.name}-seed{task.seed}"
+
+
+def expected_jobs(task: Task) -> int:
+    per_round = sum(map(len, task.edges)) + 3 + int(task.avi.alternation)  # train…, estimate, plan, (collect), evaluate
+    return per_round * task.avi.rounds
+
+
+def run_status(store: Store, run: str) -> str:
+    """A plain-text status report of a run, from the store alone."""
+    import json
+
+    from avi_orch.task import parse_task
+
+    info = store.run_info(run)
+    if info is None:
+        raise RunError(f"no run named {run!r} in {store.root}; see 'avi-orch runs'")
+    task = parse_task(info["task"], f"{run}/task.toml")
+    jobs = store.table("jobs", run=run)
+    refs = store.run_refs(run)
+    rounds_done = int(refs.loc[refs.stage == "evaluate", "round"].max()) if (refs.stage == "evaluate").any() else 0
+    done_keys = set(refs["key"])
+    running_file = store.root / "runs" / run / "running.json"
+    running = json.loads(running_file.read_text()) if running_file.exists() and info["status"] == "running" else []
+    failed = jobs[jobs.status == "failed"]
+    lines = [
+        f"run {run}: task {info['task_name']}, seed {info['seed']}, status {info['status']}",
+        f"rounds done: {rounds_done}/{task.avi.rounds}",
+        f"jobs: {len(done_keys)} done ({int((jobs.status == 'done').sum())} executed here, the rest found in the "
+        f"store), {len(running)} running, {failed['key'].nunique()} failed at least once, "
+        f"{max(expected_jobs(task) - len(done_keys) - len(running), 0)} pending",
+        f"attempts: {len(jobs)} executions, {int((jobs.status == 'interrupted').sum())} interrupted",
+    ]
+    for job in running:
+        lines.append(f"  running: {job['kind']} {job['edge']} round {job['round']} attempt {job['attempt']}")
+    if len(failed):
+        last = failed.iloc[-1]
+        err = str(last.error).strip().splitlines()[-1] if str(last.error).strip() else ""
+        lines.append(f"last error: {last.kind} {last.edge} round {last['round']} attempt {last.attempt}: {err}")
+    return "\n".join(lines)

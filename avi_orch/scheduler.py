@@ -11,9 +11,12 @@ how a resumed run skips finished work and how a run reuses another's options.
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
@@ -28,13 +31,26 @@ THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NU
                "VECLIB_MAXIMUM_THREADS")
 
 
-def pin_threads() -> None:
-    """One BLAS and one torch thread per worker: workers already run in parallel."""
+def init_worker(parent: int) -> None:
+    """Worker set-up: one BLAS and one torch thread, no SIGINT, and exit when the coordinator dies.
+
+    Ctrl-C reaches the whole process group; the coordinator alone decides what
+    stops. A coordinator killed with SIGKILL cannot clean up, so each worker
+    watches its parent and exits on its own instead of living on as an orphan.
+    """
     for var in THREAD_VARS:
         os.environ[var] = "1"
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     import torch
 
     torch.set_num_threads(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
 class InlineExecutor(Executor):
@@ -53,7 +69,17 @@ def process_pool(workers: int) -> ProcessPoolExecutor:
     # Children inherit the environment at spawn, before they import numpy.
     for var in THREAD_VARS:
         os.environ[var] = "1"
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=pin_threads)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=init_worker,
+                               initargs=(os.getpid(),))
+
+
+def terminate_workers(executor: Executor | None) -> None:
+    """Kill a process pool's workers now (they keep within-job checkpoints) and reap them."""
+    processes = getattr(executor, "_processes", None) or {}
+    for proc in list(processes.values()):
+        proc.terminate()
+    for proc in list(processes.values()):
+        proc.join(timeout=5)
 
 
 def default_workers() -> int:
@@ -76,16 +102,24 @@ class Outcome:
 
 
 class Scheduler:
-    """Runs batches of independent jobs for one run and records everything in the store."""
+    """Runs batches of independent jobs for one run and records everything in the store.
+
+    Only this (coordinating) process writes the catalog and the job log;
+    workers write payloads and return metadata.
+    """
 
     def __init__(self, store: Store, run: str, executor_factory: Callable[[], Executor], max_attempts: int = 3,
-                 clock_offset: float = 0.0, on_event: Callable[[str, Outcome, int, int], None] | None = None) -> None:
+                 clock_offset: float = 0.0, on_event: Callable[[str, Outcome, int, int], None] | None = None,
+                 job_timeout: float | None = None, checkpoint_every: int = 50) -> None:
         self.store, self.run = store, run
         self.executor_factory = executor_factory
         self.executor: Executor | None = None
         self.max_attempts = max_attempts
         self.t0 = time.time() - clock_offset
         self.on_event = on_event
+        self.job_timeout = job_timeout
+        self.checkpoint_every = checkpoint_every
+        self.state_file = store.root / "runs" / run / "running.json"
 
     def wall(self) -> float:
         return time.time() - self.t0
@@ -96,12 +130,17 @@ class Scheduler:
         return self.executor
 
     def close(self, cancel: bool = False) -> None:
+        """Shut the executor down; with ``cancel`` running jobs are killed, not awaited."""
         if self.executor is not None:
+            if cancel:
+                terminate_workers(self.executor)
             self.executor.shutdown(wait=True, cancel_futures=cancel)
             self.executor = None
+        self.state_file.unlink(missing_ok=True)
 
-    def _record(self, spec: JobSpec, result: JobResult | None, status: str, error: str = "") -> None:
-        start = result.start if result else time.time()
+    def _record(self, spec: JobSpec, result: JobResult | None, status: str, error: str = "",
+                start: float | None = None) -> None:
+        start = result.start if result else (start or time.time())
         end = result.end if result else time.time()
         self.store.log_job(self.run, {
             "run": self.run, "key": spec.key, "kind": spec.kind, "edge": spec.edge, "round": spec.round,
@@ -121,6 +160,13 @@ class Scheduler:
         self._record(spec, result, "done")
         self.store.add_ref(self.run, spec.key, spec.kind, spec.edge, spec.round, self.wall())
 
+    def _write_state(self, futures: dict[Future, JobSpec], started: dict[str, float]) -> None:
+        state = [{"key": sp.key, "kind": sp.kind, "edge": sp.edge, "round": sp.round, "attempt": sp.attempt,
+                  "since": started.get(sp.key)} for sp in futures.values()]
+        tmp = self.state_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(state))
+        os.replace(tmp, self.state_file)
+
     def run_batch(self, specs: Sequence[JobSpec]) -> list[Outcome]:
         """Run independent jobs; returns their outcomes in input order (cached ones included)."""
         outcomes: dict[str, Outcome] = {}
@@ -131,20 +177,33 @@ class Scheduler:
                 outcomes[spec.key] = Outcome(spec, True, self.store.meta(spec.key))
                 self._event("cached", outcomes[spec.key], len(outcomes), len(specs))
             else:
+                spec.checkpoint_every = self.checkpoint_every
                 pending.append(spec)
         futures: dict[Future, JobSpec] = {}
+        started: dict[str, float] = {}
         try:
             for spec in pending:
-                futures[self._executor().submit(execute, spec)] = spec
+                self._submit(spec, futures)
             while futures:
-                done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                self._write_state(futures, started)
+                done, _ = wait(futures, timeout=1.0 if self.job_timeout else None, return_when=FIRST_COMPLETED)
+                now = time.time()
+                for fut, spec in futures.items():
+                    if spec.key not in started and fut.running():
+                        started[spec.key] = now
+                if not done and self.job_timeout:
+                    late = [sp for f, sp in futures.items() if now - started.get(sp.key, now) > self.job_timeout]
+                    if late:
+                        self._restart_pool(late, futures, started, f"timed out after {self.job_timeout:g} s")
+                    continue
                 for fut in done:
                     spec = futures.pop(fut)
                     try:
                         result = fut.result()
                     except BrokenProcessPool:
-                        self._crashed(spec, "worker process died (BrokenProcessPool)", futures)
-                        continue
+                        self._restart_pool([spec], futures, started, "worker process died (BrokenProcessPool)")
+                        break
+                    started.pop(spec.key, None)
                     if result.ref is None:
                         self._record(spec, result, "failed", result.error)
                         self._retry(spec, result.error, futures)
@@ -153,11 +212,14 @@ class Scheduler:
                     outcomes[spec.key] = Outcome(spec, False, result.meta)
                     self._event("done", outcomes[spec.key], len(outcomes), len(specs))
         except KeyboardInterrupt:
-            for fut, spec in futures.items():
-                fut.cancel()
-                self._record(spec, None, "interrupted", "interrupted by the user")
+            terminate_workers(self.executor)
+            for spec in futures.values():
+                self._record(spec, None, "interrupted", "interrupted by the user", started.get(spec.key))
             raise
         return [outcomes[s.key] for s in specs]
+
+    def _submit(self, spec: JobSpec, futures: dict[Future, JobSpec]) -> None:
+        futures[self._executor().submit(execute, spec)] = spec
 
     def _event(self, what: str, outcome: Outcome, done: int, total: int) -> None:
         if self.on_event is not None:
@@ -167,15 +229,22 @@ class Scheduler:
         if spec.attempt >= self.max_attempts:
             raise JobFailed(spec, error)
         spec.attempt += 1
-        futures[self._executor().submit(execute, spec)] = spec
+        self._submit(spec, futures)
 
-    def _crashed(self, spec: JobSpec, error: str, futures: dict[Future, JobSpec]) -> None:
-        """A dead worker breaks the whole pool: rebuild it and resubmit every job that was in flight."""
-        self._record(spec, None, "failed", error)
-        in_flight = list(futures.values())
+    def _restart_pool(self, culprits: list[JobSpec], futures: dict[Future, JobSpec], started: dict[str, float],
+                      error: str) -> None:
+        """A dead or stuck worker breaks the pool: rebuild it, retry the culprits, resubmit the rest."""
+        others = [sp for sp in futures.values() if sp not in culprits]
         futures.clear()
-        self.close(cancel=True)
-        print(f"avi-orch: {error}; rebuilding the process pool", file=sys.stderr)
-        self._retry(spec, error, futures)
-        for other in in_flight:
-            futures[self._executor().submit(execute, other)] = other
+        terminate_workers(self.executor)
+        if self.executor is not None:
+            self.executor.shutdown(wait=True, cancel_futures=True)
+            self.executor = None
+        print(f"avi-orch: {', '.join(f'{c.kind} {c.edge}'.strip() for c in culprits)}: {error}; "
+              "rebuilding the process pool", file=sys.stderr)
+        for spec in culprits:
+            self._record(spec, None, "failed", error, started.pop(spec.key, None))
+            self._retry(spec, error, futures)
+        for spec in others:
+            started.pop(spec.key, None)
+            self._submit(spec, futures)

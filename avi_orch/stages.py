@@ -14,14 +14,16 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+import torch
 
 from avi_orch.envs.layouts import Layout
 from avi_orch.envs.rooms import RoomsGeometry
-from avi_orch.learners.ars import ARSConfig, train_ars
+from avi_orch.learners.ars import ARSConfig, ARSProgress, RunningStats, train_ars
 from avi_orch.learners.policy import MLPPolicy
 from avi_orch.planning import ADP, greedy_policy, plan_path, value_iteration
 from avi_orch.regions import NONE, RegionSet
@@ -41,6 +43,7 @@ class JobSpec:
     edge: str = ""
     round: int = 0
     attempt: int = 1
+    checkpoint_every: int = 0  # ARS iterations between within-job checkpoints (0: none); not part of the key
 
     @property
     def seed(self) -> np.random.SeedSequence:
@@ -65,7 +68,8 @@ class Problem:
     def __init__(self, spec: dict[str, Any]) -> None:
         self.layout = Layout.from_dict({k: v for k, v in spec["layout"].items() if k != "name"})
         self.geometry = RoomsGeometry(self.layout)
-        self.regions = RegionSet.from_list(spec["regions"], initial=spec["initial"], goal=spec["goal"])
+        self.regions = RegionSet.from_list(spec["regions"], initial=spec["initial"], goal=spec["goal"],
+                                           centre_side=spec.get("centre_side", 1.0))
         self.edges: list[list[int]] = spec["edges"]
         self.gamma: float = spec["gamma"]
         self.horizon: int = spec["horizon"]
@@ -108,6 +112,44 @@ class StartStates:
         return sample
 
 
+def checkpoint_path(spec: JobSpec) -> Path:
+    return Path(spec.root) / "checkpoints" / f"{spec.key}.pt"
+
+
+def save_checkpoint(spec: JobSpec, policy: MLPPolicy, progress: ARSProgress, rng: np.random.Generator) -> None:
+    """Atomically save an ARS job's full state: parameters, normaliser, counters and RNG state."""
+    state: dict[str, Any] = {f"policy.{k}": v for k, v in policy.state_dict().items()}
+    state |= {"iteration": progress.iteration, "samples": progress.samples,
+              "rng": json.dumps(rng.bit_generator.state)}
+    if progress.stats is not None:
+        state |= {"stats.n": progress.stats.n, "stats.total": torch.from_numpy(progress.stats.total.copy()),
+                  "stats.total_sq": torch.from_numpy(progress.stats.total_sq.copy())}
+    path = checkpoint_path(spec)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(spec: JobSpec, rng: np.random.Generator) -> tuple[MLPPolicy, ARSProgress] | None:
+    path = checkpoint_path(spec)
+    if not path.exists():
+        return None
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception:  # a damaged checkpoint only costs the work since the job started
+        path.unlink(missing_ok=True)
+        return None
+    policy = MLPPolicy.from_state_dict({k[7:]: v for k, v in state.items() if k.startswith("policy.")})
+    stats = None
+    if "stats.n" in state:
+        stats = RunningStats(policy.sizes[0])
+        stats.n, stats.total, stats.total_sq = state["stats.n"], state["stats.total"].numpy().copy(), \
+            state["stats.total_sq"].numpy().copy()
+    rng.bit_generator.state = json.loads(state["rng"])
+    return policy, ARSProgress(state["iteration"], state["samples"], stats)
+
+
 def _load(root: str, ref: ArtifactRef | None) -> Any:
     return None if ref is None else read_payload(root, ref)
 
@@ -124,16 +166,24 @@ def train(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     problem = problem_of(cfg)
     rng = np.random.default_rng(spec.seed)
     learner = ARSConfig(**{**cfg["learner"], "hidden": tuple(cfg["learner"]["hidden"])})
-    previous = _load(spec.root, spec.inputs.get("policy"))
-    if previous is None:
-        policy = MLPPolicy.initial((2, *learner.hidden, 2), ACTION_SCALE, rng)
+    resumed = load_checkpoint(spec, rng)
+    progress = None
+    if resumed is not None:
+        policy, progress = resumed
+        resumed_from = progress.iteration
+    elif (previous := _load(spec.root, spec.inputs.get("policy"))) is not None:
+        policy = MLPPolicy.from_state_dict(previous)  # parameters carry over across rounds
     else:
-        policy = MLPPolicy.from_state_dict(previous)
+        policy = MLPPolicy.initial((2, *learner.hidden, 2), ACTION_SCALE, rng)
     starts = StartStates(problem, _load(spec.root, spec.inputs.get("distribution")), cfg["start_sampling"])
     q, t = cfg["source"], cfg["target"]
     policy, samples = train_ars(policy, learner, problem.geometry, problem.regions, q, t, starts.sampler(q),
-                                rng, problem.option_horizon, problem.gamma)
-    return policy.state_dict(), {"samples": samples}
+                                rng, problem.option_horizon, problem.gamma, progress,
+                                lambda p, prog: save_checkpoint(spec, p, prog, rng), spec.checkpoint_every)
+    meta = {"samples": samples}
+    if resumed is not None:
+        meta["resumed_from_iteration"] = resumed_from
+    return policy.state_dict(), meta
 
 
 def estimate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
@@ -254,6 +304,7 @@ def execute(spec: JobSpec) -> JobResult:
     try:
         payload, meta = STAGES[spec.kind](spec)
         ref = write_payload(spec.root, OUTPUT_KIND[spec.kind], spec.key, payload)
+        checkpoint_path(spec).unlink(missing_ok=True)
         return JobResult(spec.key, ref, meta, os.getpid(), start, time.time())
     except Exception:
         return JobResult(spec.key, None, {}, os.getpid(), start, time.time(), traceback.format_exc())

@@ -87,7 +87,7 @@ def write_payload(root: str | Path, kind: str, key: str, payload: pd.DataFrame |
     rel = object_path(kind, key, fmt)
     final = root / rel
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = root / "tmp" / f"{key}.{os.getpid()}.{time.monotonic_ns()}{FORMATS[fmt]}"
+    tmp = root / "tmp" / f"{key}.{os.getpid()}.{time.monotonic_ns()}{FORMATS[fmt]}"  # pid: see clean_tmp
     tmp.parent.mkdir(parents=True, exist_ok=True)
     with open(tmp, "wb") as f:
         if fmt == "parquet":
@@ -135,7 +135,7 @@ class Store:
         self.root = Path(root)
         if not create and not (self.root / "catalog.sqlite").exists():
             raise StoreError(f"no avi-orch store at {self.root} (expected {self.root / 'catalog.sqlite'})")
-        for sub in ("objects", "runs", "tmp", "quarantine"):
+        for sub in ("objects", "runs", "tmp", "quarantine", "checkpoints"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         self._db = sqlite3.connect(self.root / "catalog.sqlite", timeout=60, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
@@ -145,13 +145,20 @@ class Store:
         self._db.close()
 
     # ------------------------------------------------------------------ artifacts
-    def clean_tmp(self, older_than: float = 0.0) -> int:
-        """Remove half-written files left by killed writers."""
+    def clean_tmp(self) -> int:
+        """Remove half-written files left by writers that have died (their pid is in the name)."""
         n = 0
-        for f in (self.root / "tmp").iterdir():
-            if time.time() - f.stat().st_mtime >= older_than:
-                f.unlink(missing_ok=True)
-                n += 1
+        for f in list((self.root / "tmp").iterdir()) + list((self.root / "checkpoints").glob("*.tmp")):
+            try:
+                pid = int(f.name.split(".")[1])
+                os.kill(pid, 0)
+                continue  # its writer is still alive (another run in this store)
+            except (IndexError, ValueError, ProcessLookupError):
+                pass
+            except PermissionError:
+                continue
+            f.unlink(missing_ok=True)
+            n += 1
         return n
 
     def commit(self, ref: ArtifactRef, parents: Iterable[str], config: dict[str, Any], meta: dict[str, Any]) -> None:
@@ -238,9 +245,21 @@ class Store:
         jobs = self.root / "runs" / run / "jobs"
         jobs.mkdir(parents=True, exist_ok=True)
         name = f"{time.time_ns()}-{record['kind']}-{record['key'][:12]}-a{record['attempt']}.parquet"
-        tmp = self.root / "tmp" / name
+        tmp = self.root / "tmp" / f"jobs.{os.getpid()}.{name}"
         pq.write_table(pa.Table.from_pylist([record]), tmp)
         os.replace(tmp, jobs / name)
+
+    def unreferenced(self) -> pd.DataFrame:
+        """Artifacts that no run's refs point at (candidates for ``gc``)."""
+        return pd.read_sql_query("SELECT key, kind, path, bytes FROM artifacts WHERE key NOT IN "
+                                 "(SELECT DISTINCT key FROM refs) ORDER BY kind, key", self._db)
+
+    def delete(self, keys: Iterable[str]) -> None:
+        for key in keys:
+            ref = self.ref(key)
+            if ref is not None:
+                (self.root / ref.path).unlink(missing_ok=True)
+                self._db.execute("DELETE FROM artifacts WHERE key=?", (key,))
 
     # ------------------------------------------------------------------ tables
     TABLES = ("evaluations", "adp", "plans", "distributions", "jobs", "catalog", "runs")

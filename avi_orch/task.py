@@ -88,6 +88,7 @@ class Task:
             "regions": self.regions.to_list(),
             "initial": self.initial,
             "goal": self.goal,
+            "centre_side": self.regions.centre_side,
             "edges": self.edges,
             "gamma": self.gamma,
             "horizon": self.horizon,
@@ -162,6 +163,8 @@ def _regions(spec: dict[str, Any], layout: Layout) -> RegionSet:
                 if k not in item:
                     raise TaskError(f"regions.list[{i}].{k}: missing")
             dims = item.get("dims", [0, 1])
+            if list(dims) != [0, 1]:
+                raise TaskError(f"regions.list[{i}].dims: rooms regions are boxes over the position, dims = [0, 1]")
             if not (len(item["low"]) == len(item["high"]) == len(dims)):
                 raise TaskError(f"regions.list[{i}]: low, high and dims must have the same length")
             if any(h < lo for lo, h in zip(item["low"], item["high"], strict=True)):

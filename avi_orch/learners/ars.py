@@ -79,6 +79,18 @@ def edge_objective(rollouts: OptionRollouts, target: int, config: ARSConfig, gam
     return rollouts.closest + bonus - config.crash_penalty * rollouts.crashed
 
 
+@dataclass
+class ARSProgress:
+    """Everything needed to continue an interrupted ``train_ars`` call bit-identically."""
+
+    iteration: int = 0
+    samples: int = 0
+    stats: RunningStats | None = None
+
+
+Checkpoint = Callable[[MLPPolicy, ARSProgress], None]
+
+
 def train_ars(
     policy: MLPPolicy,
     config: ARSConfig,
@@ -90,14 +102,23 @@ def train_ars(
     rng: np.random.Generator,
     max_steps: int,
     gamma: float,
-    on_iteration: Callable[[int, float], None] | None = None,
+    progress: ARSProgress | None = None,
+    checkpoint: Checkpoint | None = None,
+    checkpoint_every: int = 0,
 ) -> tuple[MLPPolicy, int]:
-    """Continue training ``policy`` on edge source → target; returns (policy, env steps used)."""
+    """Continue training ``policy`` on edge source → target; returns (policy, env steps used).
+
+    With ``progress`` (restored from a checkpoint together with ``rng``'s
+    state) training resumes at that iteration. ``checkpoint`` is called every
+    ``checkpoint_every`` iterations.
+    """
     n, b = config.directions, config.top
     centre = regions.regions[target].centre
-    stats = RunningStats(policy.sizes[0]) if config.normalization == "per-dimension" else None
-    samples = 0
-    for it in range(config.iterations):
+    if progress is None:
+        progress = ARSProgress(stats=RunningStats(policy.sizes[0]) if config.normalization == "per-dimension"
+                               else None)
+    stats = progress.stats
+    while progress.iteration < config.iterations:
         delta = rng.standard_normal((n, policy.dim))
         thetas = np.concatenate([policy.theta + config.noise * delta, policy.theta - config.noise * delta])
         starts = sample_starts(n, rng) if config.paired_starts else sample_starts(2 * n, rng)
@@ -106,7 +127,7 @@ def train_ars(
         ro = option_rollouts(geometry, regions, source, centre, policy, thetas, starts,
                              max_steps, keep_visited=stats is not None,
                              include_final=config.closest_includes_final)
-        samples += ro.total_steps
+        progress.samples += ro.total_steps
         r = edge_objective(ro, target, config, gamma)
         r_plus, r_minus = r[:n], r[n:]
         keep = np.argsort(-np.maximum(r_plus, r_minus), kind="stable")[:b]
@@ -116,6 +137,8 @@ def train_ars(
         if stats is not None:
             stats.push(ro.visited)
             policy.obs_mean, policy.obs_std = stats.mean_std()
-        if on_iteration is not None:
-            on_iteration(it, float(r.mean()))
-    return policy, samples
+        progress.iteration += 1
+        if checkpoint is not None and checkpoint_every > 0 and progress.iteration % checkpoint_every == 0 \
+                and progress.iteration < config.iterations:
+            checkpoint(policy, progress)
+    return policy, progress.samples

@@ -1,0 +1,227 @@
+"""Faults with real processes: SIGKILL and resume, dead workers, corruption, locks, Ctrl-C, checkpoints."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from avi_orch import open_store
+from avi_orch.stages import JobSpec, checkpoint_path, train
+from avi_orch.store import read_payload
+
+from .conftest import JOBS
+
+TINY = JOBS / "four_rooms_tiny.toml"
+COLS = {"evaluations": ["iteration", "samples", "success_rate", "discounted_return", "plan"],
+        "adp": ["iteration", "source", "option", "target", "successor", "probability", "reward"],
+        "plans": ["iteration", "region", "value", "option", "target"]}
+
+
+def cli(*args, **kw):
+    return [sys.executable, "-m", "avi_orch.cli", *map(str, args)]
+
+
+def run_cli(*args, timeout=300):
+    return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout)
+
+
+def tables(store_path, run):
+    store = open_store(store_path)
+    return {name: store.table(name, run=run)[cols].reset_index(drop=True) for name, cols in COLS.items()}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    path = tmp_path_factory.mktemp("reference")
+    out = run_cli("run", TINY, "--store", path, "--name", "ref")
+    assert out.returncode == 0, out.stderr
+    return tables(path, "ref")
+
+
+def assert_same_tables(store_path, run, reference):
+    got = tables(store_path, run)
+    for name in COLS:
+        pd.testing.assert_frame_equal(got[name], reference[name], check_dtype=False)
+
+
+def wait_for(predicate, proc, timeout=120):
+    t0 = time.time()
+    while not predicate():
+        assert proc.poll() is None, "the run ended before the moment to interrupt it"
+        assert time.time() - t0 < timeout
+        time.sleep(0.02)
+
+
+def job_files(store, run, kind=""):
+    return list((Path(store) / "runs" / run / "jobs").glob(f"*-{kind}*.parquet")) if kind else \
+        list((Path(store) / "runs" / run / "jobs").glob("*.parquet"))
+
+
+def children(pid):
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True)
+    return [int(p) for p in out.stdout.split()]
+
+
+def alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is dead for our purposes
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.parametrize("moment", ["train", "estimate", "between-rounds"])
+def test_sigkill_then_resume_gives_identical_tables(tmp_path, reference, moment):
+    store = tmp_path / "s"
+    proc = subprocess.Popen(cli("run", TINY, "--store", store, "--name", "r", "--checkpoint-every", "10"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if moment == "train":
+        wait_for(lambda: len(job_files(store, "r", "train")) >= 2, proc)
+    elif moment == "estimate":
+        wait_for(lambda: len(job_files(store, "r", "estimate")) >= 1, proc)
+    else:
+        wait_for(lambda: len(job_files(store, "r", "evaluate")) >= 1, proc)
+    workers = children(proc.pid)
+    proc.kill()
+    proc.wait()
+    deadline = time.time() + 10
+    while any(alive(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not any(alive(w) for w in workers), "workers outlived a SIGKILLed coordinator"
+    done_before = set(open_store(store).table("jobs", run="r").query("status == 'done'")["key"])
+    out = run_cli("resume", "r", "--store", store)
+    assert out.returncode == 0, out.stderr
+    assert_same_tables(store, "r", reference)
+    jobs = open_store(store).table("jobs", run="r")
+    done = jobs[jobs.status == "done"]
+    assert done["key"].is_unique  # no committed job ran again
+    assert done_before <= set(done["key"])
+
+
+def test_killed_worker_is_retried(tmp_path, reference):
+    store = tmp_path / "s"
+    proc = subprocess.Popen(cli("run", TINY, "--store", store, "--name", "r", "--workers", "1"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: len(job_files(store, "r", "train")) >= 1 and children(proc.pid), proc)
+    for pid in children(proc.pid):
+        os.kill(pid, signal.SIGKILL)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert "rebuilding the process pool" in err
+    jobs = open_store(store).table("jobs", run="r")
+    failed = jobs[jobs.status == "failed"]
+    assert len(failed) >= 1 and failed["error"].str.contains("BrokenProcessPool").all()
+    retried = jobs[jobs.key.isin(failed.key) & (jobs.status == "done")]
+    assert (retried["attempt"] >= 2).all() and len(retried) == failed["key"].nunique()
+    assert_same_tables(store, "r", reference)
+
+
+def test_corrupted_artifacts_are_quarantined_and_rebuilt(tmp_path, reference):
+    store = tmp_path / "s"
+    assert run_cli("run", TINY, "--store", store, "--name", "r").returncode == 0
+    catalog = open_store(store).table("catalog", run="r")
+    policy = catalog[(catalog.kind == "policy") & (catalog["round"] == 2)].iloc[0]
+    adp = catalog[(catalog.kind == "adp") & (catalog["round"] == 3)].iloc[0]
+    (store / policy.path).write_bytes((store / policy.path).read_bytes()[:-40])  # truncated torch file
+    data = bytearray((store / adp.path).read_bytes())
+    data[len(data) // 2] ^= 0xFF  # flipped bit in a Parquet file
+    (store / adp.path).write_bytes(bytes(data))
+    out = run_cli("run", TINY, "--store", store, "--name", "r")
+    assert out.returncode == 0, out.stderr
+    assert len(list((store / "quarantine").iterdir())) == 2
+    jobs = open_store(store).table("jobs", run="r")
+    assert (jobs.key == policy.key).sum() == 2 and (jobs.key == adp.key).sum() == 2
+    assert_same_tables(store, "r", reference)
+
+
+def test_second_run_on_the_same_run_is_refused(tmp_path):
+    store = tmp_path / "s"
+    proc = subprocess.Popen(cli("run", TINY, "--store", store, "--name", "r"), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: len(job_files(store, "r")) >= 1, proc)
+        second = run_cli("run", TINY, "--store", store, "--name", "r")
+        assert second.returncode == 2 and "already running" in second.stderr
+        other = run_cli("run", TINY, "--store", store, "--name", "other-run")  # another run in the same store
+        assert other.returncode == 0, other.stderr
+    finally:
+        proc.wait(timeout=300)
+    assert proc.returncode == 0
+
+
+def test_ctrl_c_stops_gracefully_and_leaves_no_children(tmp_path):
+    store = tmp_path / "s"
+    proc = subprocess.Popen(cli("run", TINY, "--store", store, "--name", "r"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    wait_for(lambda: len(job_files(store, "r", "train")) >= 1 and children(proc.pid), proc)
+    workers = children(proc.pid)
+    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert "avi-orch resume r" in err
+    deadline = time.time() + 10  # multiprocessing's resource tracker exits once it sees the parent gone
+    while (any(alive(w) for w in workers) or subprocess.run(["pgrep", "-s", str(proc.pid)],
+                                                            capture_output=True).stdout) and time.time() < deadline:
+        time.sleep(0.1)
+    left = subprocess.run(["pgrep", "-a", "-s", str(proc.pid)], capture_output=True, text=True).stdout
+    assert left == "", left
+    assert open_store(store).run_info("r")["status"] == "interrupted"
+    assert "status interrupted" in run_cli("status", "r", "--store", store).stdout
+
+
+def test_a_job_that_keeps_failing_ends_the_run_with_its_name(tmp_path):
+    slow = tmp_path / "slow.toml"
+    slow.write_text(TINY.read_text().replace("iterations = 60", "iterations = 5000"))
+    out = run_cli("run", slow, "--store", tmp_path / "s", "--name", "r", "--job-timeout", "1",
+                  "--max-attempts", "2")
+    assert out.returncode == 2
+    assert "failed after 2 attempts: timed out after 1 s" in out.stderr and "job train door(" in out.stderr
+    jobs = open_store(tmp_path / "s").table("jobs", run="r")
+    assert (jobs.status == "failed").sum() >= 2
+    assert "status failed" in run_cli("status", "r", "--store", tmp_path / "s").stdout
+
+
+def test_ars_checkpoint_resume_is_bit_identical(tmp_path, monkeypatch):
+    from avi_orch import stages
+    from avi_orch.task import load_task
+
+    task = load_task(TINY)
+    config = {"problem": task.problem(), "seed": 0, "source": 0, "target": 1, "round": 1,
+              "start_sampling": "centre",
+              "learner": {**task.learner.__dict__, "hidden": list(task.learner.hidden), "iterations": 30}}
+    spec = JobSpec("train", "ab" * 16, str(tmp_path), config, {"policy": None, "distribution": None},
+                   checkpoint_every=10)
+    (tmp_path / "checkpoints").mkdir()
+    first = stages.execute(spec)
+    uninterrupted, meta_a = read_payload(tmp_path, first.ref), first.meta
+    assert not any((tmp_path / "checkpoints").iterdir())  # removed once the job's output exists
+
+    real_save = stages.save_checkpoint
+    calls = []
+
+    def save_then_die(*args):
+        real_save(*args)
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the job dies right after its checkpoint at iteration 20
+
+    monkeypatch.setattr(stages, "save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(spec)
+    assert checkpoint_path(spec).exists()
+    monkeypatch.setattr(stages, "save_checkpoint", real_save)
+    second = stages.execute(spec)
+    resumed, meta_b = read_payload(tmp_path, second.ref), second.meta
+    assert meta_b["resumed_from_iteration"] == 20
+    assert meta_a["samples"] == meta_b["samples"]
+    for k in uninterrupted:
+        assert np.array_equal(uninterrupted[k].numpy(), resumed[k].numpy()), k

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import signal
 import sys
 from pathlib import Path
@@ -13,12 +14,14 @@ from avi_orch.pipeline import (
     AAVI,
     RunError,
     default_run_name,
+    final_options,
+    fit_options,
     prepare_run,
     progress_printer,
     run_lock,
     run_status,
 )
-from avi_orch.reports import evaluation_summary, format_table
+from avi_orch.reports import bound_report, evaluation_summary, format_table
 from avi_orch.scheduler import InlineExecutor, JobFailed, Scheduler, default_workers, process_pool
 from avi_orch.store import Store, StoreError, open_store
 from avi_orch.task import TaskError, load_task, parse_task
@@ -43,32 +46,51 @@ def _terminate(signum: int, frame: object) -> None:
 
 
 def _execute(task_text: str, origin: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
-             force: bool, job_timeout: float | None = None, checkpoint_every: int = 50,
-             max_attempts: int = 3) -> None:
+             force: bool, job_timeout: float | None = None, checkpoint_every: int = 50, max_attempts: int = 3,
+             options_from: str | None = None, algorithm: str | None = None) -> None:
+    """Run a task (A-AVI or R-AVI from scratch, or a transfer from another run's options) to completion."""
     try:
         task = parse_task(task_text, origin)
     except TaskError as exc:
         _fail(str(exc))
     if seed is not None:
         task = dataclasses.replace(task, seed=seed)
-    run = name or default_run_name(task)
+    if algorithm is not None:
+        task = dataclasses.replace(task, algorithm=algorithm)
     store = Store(store_path)
     store.clean_tmp()
+    policies: list[str] | None = None
+    distribution = None
+    if options_from is not None:
+        try:
+            available, distribution, source = final_options(store, options_from)
+            task, policies = fit_options(task, source, available, options_from, click.echo)
+        except RunError as exc:
+            _fail(str(exc))
+    run = name or (f"{task.name}-from-{options_from}" if options_from else default_run_name(task))
     n_workers = default_workers() if workers is None else workers
     factory = (lambda: InlineExecutor()) if n_workers == 0 else (lambda: process_pool(n_workers))
     signal.signal(signal.SIGTERM, _terminate)
+    origin_note = json.dumps({"run": options_from, "algorithm": task.algorithm}) if options_from else None
     try:
         with run_lock(store, run):
-            offset = prepare_run(store, task, run, force)
+            offset = prepare_run(store, task, run, force, origin_note)
+            what = (f"transfer from {options_from} with {task.algorithm}" if options_from
+                    else f"{task.algorithm}, {task.avi.rounds} rounds")
             click.echo(f"run {run}: task {task.name}, seed {task.seed}, {sum(map(len, task.edges))} options, "
-                       f"{task.avi.rounds} rounds, {n_workers or 'inline'} workers, store {store.root}"
+                       f"{what}, {n_workers or 'inline'} workers, store {store.root}"
                        + (" (resuming)" if offset else ""))
             scheduler = Scheduler(store, run, factory, clock_offset=offset,
                                   on_event=progress_printer(click.echo, sys.stdout.isatty()),
                                   job_timeout=job_timeout, checkpoint_every=checkpoint_every,
                                   max_attempts=max_attempts)
+            pipeline = AAVI(task, store, scheduler, click.echo)
             try:
-                table = AAVI(task, store, scheduler, click.echo).run()
+                if options_from and task.algorithm == "r-avi":
+                    assert policies is not None
+                    table = pipeline.plan_only(policies, distribution)
+                else:
+                    table = pipeline.run(policies, distribution)
             except KeyboardInterrupt:
                 scheduler.close(cancel=True)
                 store.set_status(run, "interrupted")
@@ -84,6 +106,10 @@ def _execute(task_text: str, origin: str, store_path: str, name: str | None, wor
     except (RunError, StoreError) as exc:
         _fail(str(exc))
     click.echo("")
+    if task.algorithm == "r-avi":
+        plans = store.table("plans", run=run)
+        click.echo(bound_report(plans[plans.iteration == plans.iteration.max()], task.regions.names[task.initial]))
+        click.echo("")
     click.echo(format_table(evaluation_summary(table)))
 
 
@@ -129,8 +155,31 @@ def resume(run_name: str, store_path: str, workers: int | None, job_timeout: flo
     info = store.run_info(run_name)
     if info is None:
         _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
+    origin = json.loads(info["options_from"]) if info["options_from"] else {}
     _execute(info["task"], f"{run_name}/task.toml", store_path, run_name, workers, info["seed"], False,
-             job_timeout, checkpoint_every, max_attempts)
+             job_timeout, checkpoint_every, max_attempts, origin.get("run"), origin.get("algorithm"))
+
+
+@main.command()
+@click.argument("task_file", type=click.Path(dir_okay=False))
+@click.option("--options-from", "options_from", required=True, metavar="RUN",
+              help="Reuse the final options of this run (a store lookup: nothing is copied or retrained).")
+@store_option
+@click.option("--name", help="Run name (default: <task>-from-<RUN>).")
+@click.option("--algorithm", type=click.Choice(["r-avi", "a-avi"]), default="r-avi", show_default=True,
+              help="r-avi: plan with bounds, no training; a-avi: fine-tune the options on the new task.")
+@click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
+@_execution_options
+def plan(task_file: str, options_from: str, store_path: str, name: str | None, algorithm: str, force: bool,
+         workers: int | None, job_timeout: float | None, checkpoint_every: int, max_attempts: int) -> None:
+    """Re-plan TASK_FILE with the options learned by another run."""
+    try:
+        load_task(task_file)
+        open_store(store_path)
+    except (TaskError, StoreError) as exc:
+        _fail(str(exc))
+    _execute(Path(task_file).read_text(), task_file, store_path, name, workers, None, force, job_timeout,
+             checkpoint_every, max_attempts, options_from, algorithm)
 
 
 @main.command()

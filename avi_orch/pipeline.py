@@ -49,12 +49,15 @@ def run_lock(store: Store, run: str) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def prepare_run(store: Store, task: Task, run: str, force: bool = False) -> float:
+def prepare_run(store: Store, task: Task, run: str, force: bool = False, options_from: str | None = None) -> float:
     """Register a new run or check that an existing one has the same task; returns elapsed seconds."""
     info = store.run_info(run)
     if info is None:
-        store.create_run(run, task.name, task.content_hash(), task.seed, task.source_text)
+        store.create_run(run, task.name, task.content_hash(), task.seed, task.source_text, options_from)
         return 0.0
+    if (info["options_from"] or None) != options_from:
+        raise RunError(f"run {run!r} already exists with other options (from {info['options_from'] or 'training'}); "
+                       "pick another --name")
     if info["task_hash"] != task.content_hash():
         if not force:
             raise RunError(f"run {run!r} was started with a different task (stored in "
@@ -73,6 +76,7 @@ class AAVI:
         self.problem = task.problem()
         self.names = task.regions.names
         self.options = [(q, j, t) for q, out in enumerate(task.edges) for j, t in enumerate(out)]
+        self.algorithm = task.algorithm
 
     def _spec(self, kind: str, config: dict[str, Any], inputs: dict[str, Any], edge: str, round_: int) -> JobSpec:
         config = {"problem": self.problem, "seed": self.task.seed, **config}
@@ -88,45 +92,69 @@ class AAVI:
             raise StoreError(f"input artifact {key} is not in the catalog")
         return ref
 
-    def run(self) -> pd.DataFrame:
+    def _estimate_and_plan(self, policies: list[str], distribution: str | None, i: int) -> tuple[JobSpec, int]:
+        """Stages 2-3 of a round: A-AVI's expected ADP and value iteration, or R-AVI's bounds and robust plan."""
+        avi, ravi = self.task.avi, self.task.ravi
+        if self.algorithm == "r-avi":
+            est_cfg = {"method": "bounds", "bound_states": ravi.bound_states, "bound_rollouts": ravi.bound_rollouts,
+                       "round": i, "start_sampling": avi.start_sampling}
+            plan_cfg = {"method": "robust", "vi_sweeps": ravi.vi_sweeps, "vi_tolerance": ravi.vi_tolerance,
+                        "v_min": ravi.v_min, "round": i}
+        else:
+            est_cfg = {"estimate_rollouts": avi.estimate_rollouts, "round": i, "start_sampling": avi.start_sampling}
+            plan_cfg = {"vi_sweeps": avi.vi_sweeps, "vi_tolerance": avi.vi_tolerance, "v_min": avi.v_min,
+                        "round": i}
+        est = self._spec("estimate", est_cfg, {"policies": policies, "distribution": distribution}, "", i)
+        samples = sum(int(x.meta["samples"]) for x in self.scheduler.run_batch([est]))
+        plan = self._spec("plan", plan_cfg, {"adp": est.key}, "", i)
+        self.scheduler.run_batch([plan])
+        return plan, samples
+
+    def _evaluate(self, plan: JobSpec, policies: list[str], samples: int, i: int, rounds: int) -> None:
+        ev = self._spec("evaluate", {"episodes": self.task.evaluation.episodes, "samples": samples, "round": i},
+                        {"plan": plan.key, "policies": policies}, "", i)
+        self.scheduler.run_batch([ev])
+        row = self.store.read(ev.key).iloc[0]
+        self.echo(f"round {i:>2}/{rounds}  samples {samples:>11,}  success {row.success_rate:.3f}  "
+                  f"return {row.discounted_return:.3f}  wall {self.scheduler.wall():6.1f}s  plan {row.plan}")
+
+    def run(self, policies: list[str | None] | None = None, distribution: str | None = None) -> pd.DataFrame:
+        """All rounds; ``policies`` and ``distribution`` seed the first round (fine-tuning stored options)."""
         task, avi = self.task, self.task.avi
-        policies: list[str | None] = [None] * len(self.options)
-        distribution: str | None = None
+        current: list[str | None] = list(policies) if policies else [None] * len(self.options)
         samples = 0
         learner = asdict(task.learner)
         for i in range(1, avi.rounds + 1):
             train = [
                 self._spec("train", {"source": q, "target": t, "learner": learner, "round": i,
                                      "start_sampling": avi.start_sampling},
-                           {"policy": policies[o], "distribution": distribution},
+                           {"policy": current[o], "distribution": distribution},
                            option_name(self.names, q, t), i)
                 for o, (q, j, t) in enumerate(self.options)
             ]
             outcomes = self.scheduler.run_batch(train)
-            policies = [s.key for s in train]
+            trained = [s.key for s in train]
+            current = list(trained)
             samples += sum(int(x.meta["samples"]) for x in outcomes)
-
-            est = self._spec("estimate", {"estimate_rollouts": avi.estimate_rollouts, "round": i,
-                                          "start_sampling": avi.start_sampling},
-                             {"policies": policies, "distribution": distribution}, "", i)
-            samples += sum(int(x.meta["samples"]) for x in self.scheduler.run_batch([est]))
-
-            plan = self._spec("plan", {"vi_sweeps": avi.vi_sweeps, "vi_tolerance": avi.vi_tolerance,
-                                       "v_min": avi.v_min, "round": i}, {"adp": est.key}, "", i)
-            self.scheduler.run_batch([plan])
-
+            plan, n = self._estimate_and_plan(trained, distribution, i)
+            samples += n
             if avi.alternation:
                 col = self._spec("collect", {"collect_rollouts": avi.collect_rollouts, "round": i},
-                                 {"plan": plan.key, "policies": policies, "distribution": distribution}, "", i)
+                                 {"plan": plan.key, "policies": trained, "distribution": distribution}, "", i)
                 samples += sum(int(x.meta["samples"]) for x in self.scheduler.run_batch([col]))
                 distribution = col.key
+            self._evaluate(plan, trained, samples, i, avi.rounds)
+        return self.store.table("evaluations", run=self.scheduler.run)
 
-            ev = self._spec("evaluate", {"episodes": task.evaluation.episodes, "samples": samples, "round": i},
-                            {"plan": plan.key, "policies": policies}, "", i)
-            self.scheduler.run_batch([ev])
-            row = self.store.read(ev.key).iloc[0]
-            self.echo(f"round {i:>2}/{avi.rounds}  samples {samples:>11,}  success {row.success_rate:.3f}  "
-                      f"return {row.discounted_return:.3f}  wall {self.scheduler.wall():6.1f}s  plan {row.plan}")
+    def plan_only(self, policies: list[str], distribution: str | None) -> pd.DataFrame:
+        """R-AVI transfer: bounds, robust plan and evaluation with stored options; no training."""
+        for key, (q, _, t) in zip(policies, self.options, strict=True):
+            self.store.add_ref(self.scheduler.run, key, "option", option_name(self.names, q, t), 0,
+                               self.scheduler.wall())
+        if distribution is not None:
+            self.store.add_ref(self.scheduler.run, distribution, "distribution", "", 0, self.scheduler.wall())
+        plan, samples = self._estimate_and_plan(policies, distribution, 1)
+        self._evaluate(plan, policies, samples, 1, 1)
         return self.store.table("evaluations", run=self.scheduler.run)
 
 
@@ -188,3 +216,58 @@ def run_status(store: Store, run: str) -> str:
         err = str(last.error).strip().splitlines()[-1] if str(last.error).strip() else ""
         lines.append(f"last error: {last.kind} {last.edge} round {last['round']} attempt {last.attempt}: {err}")
     return "\n".join(lines)
+
+
+def final_options(store: Store, run: str) -> tuple[dict[str, str], str | None, Task]:
+    """The last round's option policies of a run by edge name, its last distribution D and its task."""
+    from avi_orch.task import parse_task
+
+    info = store.run_info(run)
+    if info is None:
+        raise RunError(f"--options-from: no run named {run!r} in {store.root}; see 'avi-orch runs'")
+    refs = store.run_refs(run)
+    options = refs[refs.stage.isin(["train", "option"])]
+    if options.empty:
+        raise RunError(f"--options-from: run {run!r} has no trained options yet")
+    last = options.sort_values("round").groupby("edge").tail(1)
+    dist = refs[refs.stage.isin(["collect", "distribution"])].sort_values("round")
+    return dict(zip(last.edge, last.key, strict=True)), (dist.key.iloc[-1] if len(dist) else None), \
+        parse_task(info["task"], f"{run}/task.toml")
+
+
+def fit_options(task: Task, source: Task, available: dict[str, str], run: str, echo: Echo) -> tuple[Task, list[str]]:
+    """Check a run's options fit a new task: same regions by name and box; keep the edges that have an option."""
+    import dataclasses
+
+    theirs = {r.name: r for r in source.regions.regions}
+    for r in task.regions.regions:
+        if r.name not in theirs:
+            raise RunError(f"--options-from {run}: region {r.name!r} of task {task.name} is not a region of "
+                           f"{source.name} (its regions are {sorted(theirs)}); options only transfer between "
+                           "tasks with the same regions")
+        o = theirs[r.name]
+        if (o.low, o.high, o.dims) != (r.low, r.high, r.dims):
+            raise RunError(f"--options-from {run}: region {r.name!r} differs between the tasks "
+                           f"({list(o.low)}-{list(o.high)} on dims {list(o.dims)} vs {list(r.low)}-{list(r.high)} "
+                           f"on dims {list(r.dims)})")
+    names = task.regions.names
+    edges, keys, dropped = [], [], []
+    for q, out in enumerate(task.edges):
+        kept = []
+        for t in out:
+            name = option_name(names, q, t)
+            if name in available:
+                kept.append(t)
+                keys.append(available[name])
+            else:
+                dropped.append(name)
+        edges.append(kept)
+    if dropped:
+        echo(f"note: {len(dropped)} edges of {task.name} have no option in {run} and are left out: "
+             + ", ".join(dropped))
+    from avi_orch.regions import reachable
+
+    if task.goal not in reachable(edges, task.initial):
+        raise RunError(f"--options-from {run}: with the options available there is no path from "
+                       f"{names[task.initial]} to {names[task.goal]}")
+    return dataclasses.replace(task, edges=edges), keys

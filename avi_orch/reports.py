@@ -22,3 +22,30 @@ def format_table(df: pd.DataFrame, fmt: str = "table") -> str:
 def evaluation_summary(df: pd.DataFrame) -> pd.DataFrame:
     cols = [c for c in EVAL_COLUMNS if c in df.columns]
     return df[cols]
+
+
+def bound_report(plan: pd.DataFrame, initial: str) -> str:
+    """R-AVI's certificate for one plan table: the value interval, Theorem 3.1 and the regions behind the gap."""
+    first = plan.iloc[0]
+    init = plan[plan.region == initial].iloc[0]
+    path = [initial]
+    by_region = plan.set_index("region")
+    while by_region.loc[path[-1], "target"] and len(path) <= len(plan):
+        path.append(by_region.loc[path[-1], "target"])
+        if path[-1] in path[:-1]:
+            break
+    lines = [
+        "plan (conservative policy): " + " -> ".join(path),
+        f"value of the initial region: V_low {init.value:.4f} <= V <= V_up {init.value_up:.4f}",
+        f"Theorem 3.1: eps_T {first.eps_T:.4g}, eps_R {first.eps_R:.4g}, |S|*eps_T {first.regions_times_eps_T:.4g} "
+        f"vs 1-gamma {first.one_minus_gamma:.4g}: "
+        + (f"assumption holds; J(plan) >= J(best option policy) - {first.theorem_bound:.4g}"
+           if bool(first.assumption_holds) else "assumption fails, so the theorem gives no guarantee"),
+        "regions with the widest value gap (redesign these first):",
+    ]
+    gaps = plan.assign(gap=plan.value_up - plan.value).sort_values(["gap", "region_eps_T"], ascending=False)
+    for row in gaps.head(4).itertuples():
+        lines.append(f"  {row.region:<20} gap {row.gap:.4f}  [{row.value:.4f}, {row.value_up:.4f}]  "
+                     f"eps_T {row.region_eps_T:.4g}  eps_R {row.region_eps_R:.4g}"
+                     + ("  (on plan)" if row.on_plan else ""))
+    return "\n".join(lines)

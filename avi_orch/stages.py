@@ -26,6 +26,14 @@ from avi_orch.envs.rooms import RoomsGeometry
 from avi_orch.learners.ars import ARSConfig, ARSProgress, RunningStats, train_ars
 from avi_orch.learners.policy import MLPPolicy
 from avi_orch.planning import ADP, greedy_policy, plan_path, value_iteration
+from avi_orch.ravi import (
+    ADPBounds,
+    bounds_from_samples,
+    conservative_policy,
+    gap_by_region,
+    guarantee,
+    robust_value_iteration,
+)
 from avi_orch.regions import NONE, RegionSet
 from avi_orch.rollouts import option_rollouts, task_rollouts
 from avi_orch.store import ArtifactRef, read_payload, write_payload
@@ -189,6 +197,8 @@ def train(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
 def estimate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """Estimate P and R of every option from rollouts started in D (facts §4.3)."""
     cfg = spec.config
+    if cfg.get("method") == "bounds":
+        return estimate_bounds(spec)
     problem = problem_of(cfg)
     rng = np.random.default_rng(spec.seed)
     policies = _policies(spec)
@@ -211,9 +221,77 @@ def estimate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     return df, {"samples": samples}
 
 
+def estimate_bounds(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
+    """R-AVI's bounds (facts §5.1): per option, min and max over sampled start states of R and P.
+
+    Each of ``bound_states`` start states from D gets ``bound_rollouts``
+    rollouts for R and as many again for P, all in one batched rollout.
+    """
+    cfg = spec.config
+    problem = problem_of(cfg)
+    rng = np.random.default_rng(spec.seed)
+    policies = _policies(spec)
+    starts = StartStates(problem, _load(spec.root, spec.inputs.get("distribution")), cfg["start_sampling"])
+    m, n = cfg["bound_states"], cfg["bound_rollouts"]
+    bounds = ADPBounds.empty(problem.edges)
+    k_none, goal, samples = len(problem.regions), problem.regions.goal, 0
+    state_of = np.repeat(np.arange(m), n)
+    for o, (q, _, t) in enumerate(problem.options):
+        pol = policies[o]
+        s0 = np.repeat(starts.sampler(q)(m, rng), n, axis=0)
+        ro = option_rollouts(problem.geometry, problem.regions, q, problem.regions.regions[t].centre, pol,
+                             pol.theta[None], np.concatenate([s0, s0]), problem.option_horizon)
+        samples += ro.total_steps
+        half = m * n
+        r = np.where(ro.final_region[:half] == goal, problem.gamma ** (ro.steps[:half] - 1), 0.0)
+        per_state_r = r.reshape(m, n).mean(1)
+        succ = np.where(ro.final_region[half:] == NONE, k_none, ro.final_region[half:])
+        per_state_p = np.zeros((m, k_none + 1))
+        np.add.at(per_state_p, (state_of, succ), problem.gamma ** ro.steps[half:] / n)
+        bounds.P_low[o], bounds.P_up[o], bounds.R_low[o], bounds.R_up[o] = bounds_from_samples(per_state_p,
+                                                                                               per_state_r)
+    df = bounds.to_frame(problem.regions.names)
+    df.insert(0, "iteration", spec.round)
+    return df, {"samples": samples}
+
+
+def plan_robust(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
+    """R-AVI planning (facts §5.2-5.3) with Theorem 3.1's guarantee and each region's share of the gap."""
+    cfg = spec.config
+    problem = problem_of(cfg)
+    names = problem.regions.names
+    bounds = ADPBounds.from_frame(_load(spec.root, spec.inputs["adp"]), names, problem.edges)
+    v_low, v_up, sweeps = robust_value_iteration(bounds, cfg["vi_sweeps"], cfg["v_min"], cfg["vi_tolerance"])
+    policy = conservative_policy(bounds, v_low)
+    path = plan_path(policy, problem.edges, problem.regions.initial)
+    gaps = gap_by_region(bounds, v_low, v_up, names, set(path)).set_index("region")
+    g = guarantee(bounds, problem.gamma)
+    df = pd.DataFrame({
+        "iteration": spec.round,
+        "region": names,
+        "value": v_low[:-1],
+        "value_up": v_up[:-1],
+        "option": policy[:-1],
+        "target": [names[problem.edges[q][policy[q]]] if policy[q] >= 0 else "" for q in range(len(names))],
+        "on_plan": [q in set(path) for q in range(len(names))],
+        "sweeps": sweeps,
+        "region_eps_T": gaps.loc[names, "eps_T"].to_numpy(),
+        "region_eps_R": gaps.loc[names, "eps_R"].to_numpy(),
+        "eps_T": g.eps_T,
+        "eps_R": g.eps_R,
+        "regions_times_eps_T": g.s_eps_T,
+        "one_minus_gamma": 1 - problem.gamma,
+        "assumption_holds": g.assumption_holds,
+        "theorem_bound": np.nan if g.bound is None else g.bound,
+    })
+    return df, {"samples": 0}
+
+
 def plan(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """Value iteration on the estimated ADP and the greedy high-level policy (facts §4.4)."""
     cfg = spec.config
+    if cfg.get("method") == "robust":
+        return plan_robust(spec)
     problem = problem_of(cfg)
     adp = ADP.from_frame(_load(spec.root, spec.inputs["adp"]), problem.regions.names, problem.edges)
     values, sweeps = value_iteration(adp, cfg["vi_sweeps"], cfg["v_min"], cfg["vi_tolerance"])

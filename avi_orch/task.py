@@ -36,6 +36,7 @@ class TaskError(ValueError):
 
 REGION_KINDS = ("doorways", "room-centers", "full-rooms", "random", "explicit")
 EDGE_KINDS = ("derived", "k-nearest", "explicit")
+ALGORITHMS = ("a-avi", "r-avi")
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,15 @@ class AVIConfig:
     estimate_rollouts: int = 50  # for R, and again for P (separate rollouts, as the reference)
     vi_sweeps: int = 500
     vi_tolerance: float = 0.0  # 0 = always vi_sweeps sweeps, as the reference
+    v_min: float = -1.0
+
+
+@dataclass(frozen=True)
+class RAVIConfig:
+    bound_states: int = 10  # start states sampled from D per option (facts §5.1)
+    bound_rollouts: int = 10  # rollouts per start state, for R and again for P
+    vi_sweeps: int = 500
+    vi_tolerance: float = 1e-10  # sup-norm change of V_low and V_up that ends robust value iteration
     v_min: float = -1.0
 
 
@@ -70,6 +80,7 @@ class Task:
     gamma: float = 0.99
     learner: ARSConfig = field(default_factory=ARSConfig)
     avi: AVIConfig = field(default_factory=AVIConfig)
+    ravi: RAVIConfig = field(default_factory=RAVIConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     source_text: str = ""
 
@@ -98,7 +109,8 @@ class Task:
     def resolved(self) -> dict[str, Any]:
         return {
             "name": self.name, "seed": self.seed, "algorithm": self.algorithm, "problem": self.problem(),
-            "learner": asdict(self.learner), "avi": asdict(self.avi), "evaluation": asdict(self.evaluation),
+            "learner": asdict(self.learner), "avi": asdict(self.avi), "ravi": asdict(self.ravi),
+            "evaluation": asdict(self.evaluation),
         }
 
     def content_hash(self) -> str:
@@ -217,7 +229,7 @@ def parse_task(text: str, origin: str = "<task>") -> Task:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise TaskError(f"{origin}: not valid TOML ({exc})") from None
-    _take(raw, "", {"name", "seed", "algorithm", "env", "regions", "edges", "learner", "avi", "evaluation"})
+    _take(raw, "", {"name", "seed", "algorithm", "env", "regions", "edges", "learner", "avi", "ravi", "evaluation"})
     name = raw.get("name")
     if not isinstance(name, str) or not name:
         raise TaskError("name: missing; give the task a name, e.g. name = \"nine-rooms\"")
@@ -225,8 +237,8 @@ def parse_task(text: str, origin: str = "<task>") -> Task:
     if not isinstance(seed, int) or seed < 0:
         raise TaskError("seed: must be a non-negative whole number")
     algorithm = raw.get("algorithm", "a-avi")
-    if algorithm != "a-avi":
-        raise TaskError(f"algorithm: {algorithm!r} is not supported yet; use \"a-avi\"")
+    if algorithm not in ALGORITHMS:
+        raise TaskError(f"algorithm: unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
 
     env = raw.get("env", {})
     _take(env, "env.", {"kind", "layout", "horizon", "gamma", "option_horizon"})
@@ -285,11 +297,15 @@ def parse_task(text: str, origin: str = "<task>") -> Task:
         raise TaskError("avi.start_sampling: choose \"centre\" or \"uniform\"")
     if avi.vi_tolerance < 0:
         raise TaskError("avi.vi_tolerance: must be >= 0")
+    ravi = _dataclass_from(RAVIConfig, raw.get("ravi", {}), "ravi.")
+    _positive(ravi, "ravi.", ("bound_states", "bound_rollouts", "vi_sweeps"))
+    if ravi.vi_tolerance < 0:
+        raise TaskError("ravi.vi_tolerance: must be >= 0")
     evaluation = _dataclass_from(EvalConfig, raw.get("evaluation", {}), "evaluation.")
     _positive(evaluation, "evaluation.", ("episodes",))
     return Task(name=name, seed=seed, algorithm=algorithm, layout=layout, regions=regions, edges=edges,
                 region_spec=region_spec, edge_spec=edge_spec, horizon=horizon, option_horizon=option_horizon,
-                gamma=float(gamma), learner=learner, avi=avi, evaluation=evaluation, source_text=text)
+                gamma=float(gamma), learner=learner, avi=avi, ravi=ravi, evaluation=evaluation, source_text=text)
 
 
 def load_task(path: str | Path) -> Task:

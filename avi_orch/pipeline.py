@@ -58,7 +58,10 @@ def prepare_run(store: Store, task: Task, run: str, force: bool = False, options
     if (info["options_from"] or None) != options_from:
         raise RunError(f"run {run!r} already exists with other options (from {info['options_from'] or 'training'}); "
                        "pick another --name")
-    if info["task_hash"] != task.content_hash():
+    if info["task_hash"] != task.content_hash() and info["task"] == task.source_text and info["seed"] == task.seed:
+        # the same file read by newer code (new defaults): the text is the user's intent
+        store.update_run_task(run, task.content_hash(), task.seed, task.source_text)
+    elif info["task_hash"] != task.content_hash():
         if not force:
             raise RunError(f"run {run!r} was started with a different task (stored in "
                            f"{store.root / 'runs' / run / 'task.toml'}); use a new --name, or --force to continue "

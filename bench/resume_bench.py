@@ -71,12 +71,12 @@ def main() -> None:
             running = b / "runs" / "r" / "running.json"
             now = time.time()
             in_flight = json.loads(running.read_text()) if running.exists() else []
-            work = sum(now - j["since"] for j in in_flight if j.get("since"))
+            ages = [now - j["since"] for j in in_flight if j.get("since")]  # started, not just queued
             proc.send_signal(signal.SIGKILL)
             proc.wait()
-            lost += work / max(len(in_flight), 1)  # jobs ran in parallel: wall time lost ≈ mean in-flight age
-            print(f"kill {k + 1} at {elapsed + delay:6.1f} s of run time: {len(in_flight)} jobs in flight "
-                  f"(≈{work:.1f} worker-seconds lost)")
+            lost += max(ages, default=0.0)  # running jobs overlap: the wall time lost is at most the oldest's age
+            print(f"kill {k + 1} at {elapsed + delay:6.1f} s of run time: {len(ages)} jobs running, "
+                  f"{len(in_flight) - len(ages)} queued ({sum(ages):.1f} worker-seconds in flight)")
         seg = time.perf_counter() - t
         segments.append(seg)
         elapsed += seg

@@ -145,11 +145,13 @@ def test_corrupted_artifacts_are_quarantined_and_rebuilt(tmp_path, reference):
 
 def test_second_run_on_the_same_run_is_refused(tmp_path):
     store = tmp_path / "s"
-    proc = subprocess.Popen(cli("run", TINY, "--store", store, "--name", "r"), stdout=subprocess.DEVNULL,
+    slow = tmp_path / "slow.toml"  # long enough that the second command starts while the first still runs
+    slow.write_text(TINY.read_text().replace("iterations = 60", "iterations = 300"))
+    proc = subprocess.Popen(cli("run", slow, "--store", store, "--name", "r"), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
-        wait_for(lambda: len(job_files(store, "r")) >= 1, proc)
-        second = run_cli("run", TINY, "--store", store, "--name", "r")
+        wait_for(lambda: (store / "runs" / "r" / "lock").exists(), proc)
+        second = run_cli("run", slow, "--store", store, "--name", "r")
         assert second.returncode == 2 and "already running" in second.stderr
         other = run_cli("run", TINY, "--store", store, "--name", "other-run")  # another run in the same store
         assert other.returncode == 0, other.stderr

@@ -6,7 +6,13 @@ STORE  ?= artifacts
 TASK   ?= jobs/nine_rooms.toml
 WORKERS ?=
 
-.PHONY: install pipeline test lint bench clean-store
+# Budgets of `make experiments` (small by default; the paper used 10 seeds, 30 rounds, 200 iterations).
+EXP_SEEDS      ?= 0-1
+EXP_ROUNDS     ?= 4
+EXP_ITERATIONS ?= 100
+EXP_OUT        ?= $(STORE)/reports
+
+.PHONY: install pipeline test lint bench experiments clean-store
 
 install: $(VENV)/.installed
 
@@ -32,6 +38,10 @@ lint: install
 
 bench: install
 	$(BIN)/python bench/rooms_bench.py --store $(STORE)/bench
+
+experiments: install
+	$(BIN)/python bench/experiments.py --store $(STORE) --out $(EXP_OUT) --seeds $(EXP_SEEDS) \
+		--rounds $(EXP_ROUNDS) --iterations $(EXP_ITERATIONS)
 
 clean-store:
 	rm -rf $(STORE)/catalog.sqlite* $(STORE)/objects $(STORE)/runs $(STORE)/tmp $(STORE)/quarantine

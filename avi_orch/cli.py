@@ -20,11 +20,19 @@ from avi_orch.pipeline import (
     progress_printer,
     run_lock,
     run_status,
+    run_sweep,
 )
 from avi_orch.reports import bound_report, evaluation_summary, format_table
-from avi_orch.scheduler import InlineExecutor, JobFailed, Scheduler, default_workers, process_pool
+from avi_orch.scheduler import (
+    InlineExecutor,
+    JobFailed,
+    Scheduler,
+    default_workers,
+    process_pool,
+    terminate_workers,
+)
 from avi_orch.store import Store, StoreError, open_store
-from avi_orch.task import TaskError, load_task, parse_task
+from avi_orch.task import TaskError, apply_overrides, load_task, parse_task
 
 store_option = click.option("--store", "store_path", default="artifacts", show_default=True,
                             type=click.Path(file_okay=False), help="Artifact store folder.")
@@ -220,17 +228,140 @@ def gc(store_path: str, yes: bool) -> None:
 @store_option
 @click.option("--table", "table_name", default="evaluations", show_default=True,
               type=click.Choice(list(Store.TABLES)), help="Which table.")
+@click.option("--task", "task_name", help="Only runs of this task.")
+@click.option("--iteration", type=int, help="Only this round.")
 @click.option("--format", "fmt", default="table", show_default=True, type=click.Choice(["table", "csv", "json"]))
-def results(run_name: str | None, store_path: str, table_name: str, fmt: str) -> None:
+def results(run_name: str | None, store_path: str, table_name: str, task_name: str | None, iteration: int | None,
+            fmt: str) -> None:
     """Print a results table (of RUN_NAME, or of every run)."""
     try:
         store = open_store(store_path)
         if run_name and store.run_info(run_name) is None:
             _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
         df = store.table(table_name, run=run_name)
+        if task_name is not None and "run" in df:
+            runs_of = store.table("runs")
+            df = df[df.run.isin(runs_of.loc[runs_of.task == task_name, "run"])]
+        if iteration is not None:
+            column = "iteration" if "iteration" in df else "round"
+            df = df[df[column] == iteration]
     except StoreError as exc:
         _fail(str(exc))
     click.echo(format_table(df, fmt))
+
+
+@main.command()
+@click.argument("run_name")
+@store_option
+@click.option("--to", "to_dir", required=True, type=click.Path(file_okay=False), help="Folder to write into.")
+def export(run_name: str, store_path: str, to_dir: str) -> None:
+    """Write RUN_NAME's tables as plain Parquet files (read them with pandas.read_parquet)."""
+    try:
+        store = open_store(store_path)
+        if store.run_info(run_name) is None:
+            _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
+        out = Path(to_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        for name in Store.TABLES:
+            df = store.table(name, run=run_name) if name != "runs" else store.table("runs")
+            if name == "runs":
+                df = df[df.run == run_name]
+            tmp = out / f".{name}.parquet.tmp"
+            df.to_parquet(tmp, index=False)
+            tmp.replace(out / f"{name}.parquet")
+            click.echo(f"{out / (name + '.parquet')}: {len(df)} rows")
+    except StoreError as exc:
+        _fail(str(exc))
+
+
+@main.command()
+@click.argument("runs_", metavar="RUN...", nargs=-1, required=True)
+@store_option
+@click.option("--x", "x_axis", type=click.Choice(["samples", "minutes"]), default="samples", show_default=True)
+@click.option("--y", "y_axis", type=click.Choice(["success", "return"]), default="success", show_default=True)
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="PNG file to write.")
+def plot(runs_: tuple[str, ...], store_path: str, x_axis: str, y_axis: str, output: str) -> None:
+    """Learning curves of RUN... (runs of one task are averaged, with a mean ± std band)."""
+    from avi_orch.figures import plot_curves
+
+    try:
+        data = plot_curves(open_store(store_path), list(runs_), output, x_axis, y_axis)
+    except (StoreError, ValueError) as exc:
+        _fail(str(exc))
+    click.echo(f"wrote {output}: {data.task.nunique()} curves, {len(data)} points")
+
+
+@main.command()
+@click.argument("run_name")
+@store_option
+@click.option("--iteration", type=int, help="Round to show (default: the last).")
+@click.option("--trajectories", type=int, default=5, show_default=True, help="Sampled episodes to draw.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="PNG file to write.")
+def show(run_name: str, store_path: str, iteration: int | None, trajectories: int, output: str) -> None:
+    """A map of RUN_NAME's environment with its regions, edges, plan, trajectories and start states."""
+    from avi_orch.figures import show_map
+
+    try:
+        drawn = show_map(open_store(store_path), run_name, output, iteration, trajectories)
+    except (StoreError, ValueError) as exc:
+        _fail(str(exc))
+    click.echo(f"wrote {output}: round {drawn['iteration']}, plan "
+               + " -> ".join([e[0] for e in drawn["plan_edges"]] + [drawn["plan_edges"][-1][1]]
+                             if drawn["plan_edges"] else ["(none)"]))
+
+
+def _seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            out += list(range(int(lo), int(hi) + 1))
+        elif part.strip():
+            out.append(int(part))
+    return out
+
+
+@main.command()
+@click.argument("task_file", type=click.Path(dir_okay=False))
+@store_option
+@click.option("--seeds", default="0", show_default=True, help="Seeds, e.g. 0-9 or 0,3,5.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a task field, e.g. --set learner.iterations=100 (repeatable).")
+@click.option("--workers", type=int, help="Worker processes shared by all runs (default: one per core).")
+def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...], workers: int | None) -> None:
+    """Run TASK_FILE for several seeds (and overrides) at once; the runs' jobs interleave on one pool."""
+    try:
+        seed_list = _seeds(seeds)
+    except ValueError:
+        _fail(f"--seeds {seeds!r}: give seeds like 0-9 or 0,3,5")
+    try:
+        text = apply_overrides(Path(task_file).read_text(), list(overrides)) if overrides \
+            else Path(task_file).read_text()
+        base = parse_task(text, task_file)
+    except TaskError as exc:
+        _fail(str(exc))
+    suffix = "".join(f"-{o.split('=')[0].split('.')[-1]}{o.split('=', 1)[1]}" for o in overrides)
+    tasks = []
+    for seed in seed_list:
+        seeded = text.replace(f"seed = {base.seed}\n", f"seed = {seed}\n", 1) if f"seed = {base.seed}\n" in text \
+            else f"seed = {seed}\n" + text
+        task = parse_task(seeded, task_file)
+        tasks.append((f"{task.name}{suffix}-seed{seed}", task))
+    n_workers = default_workers() if workers is None else workers
+    executor = process_pool(n_workers)
+    click.echo(f"sweep: {len(tasks)} runs of {base.name} on {n_workers} workers, store {store_path}")
+    try:
+        status = run_sweep(tasks, store_path, executor, click.echo)
+    except KeyboardInterrupt:
+        terminate_workers(executor)
+        click.echo("interrupted; re-run the same sweep command to resume", err=True)
+        sys.exit(130)
+    finally:
+        executor.shutdown(wait=False, cancel_futures=True)
+    for run_name, state in status.items():
+        click.echo(f"{run_name}: {state}")
+    if any(state != "done" for state in status.values()):
+        sys.exit(1)
 
 
 @main.command()

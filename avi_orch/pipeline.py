@@ -274,3 +274,39 @@ def fit_options(task: Task, source: Task, available: dict[str, str], run: str, e
         raise RunError(f"--options-from {run}: with the options available there is no path from "
                        f"{names[task.initial]} to {names[task.goal]}")
     return dataclasses.replace(task, edges=edges), keys
+
+
+def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, echo: Echo) -> dict[str, str]:
+    """Run several runs at once on one shared executor, so their jobs interleave on the pool.
+
+    Each run has its own thread, store connection, lock and scheduler; runs
+    whose jobs have identical keys share the artifacts through the store.
+    Returns each run's final status.
+    """
+    import threading
+
+    status: dict[str, str] = {}
+
+    def one(run: str, task: Task) -> None:
+        store = Store(store_root)
+        try:
+            with run_lock(store, run):
+                offset = prepare_run(store, task, run)
+                scheduler = Scheduler(store, run, lambda: executor, clock_offset=offset, owns_executor=False)
+                AAVI(task, store, scheduler, lambda line: echo(f"[{run}] {line}")).run()
+                store.set_status(run, "done")
+                status[run] = "done"
+        except Exception as exc:  # reported per run; the other runs go on
+            store.set_status(run, "failed")
+            status[run] = f"failed: {exc}"
+            echo(f"[{run}] failed: {exc}")
+        finally:
+            store.close()
+
+    threads = [threading.Thread(target=one, args=(run, task), daemon=True) for run, task in tasks]
+    for t in threads:
+        t.start()
+    for t in threads:
+        while t.is_alive():
+            t.join(timeout=0.5)
+    return status

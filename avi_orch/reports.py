@@ -49,3 +49,11 @@ def bound_report(plan: pd.DataFrame, initial: str) -> str:
                      f"eps_T {row.region_eps_T:.4g}  eps_R {row.region_eps_R:.4g}"
                      + ("  (on plan)" if row.on_plan else ""))
     return "\n".join(lines)
+
+
+def markdown_table(df: pd.DataFrame) -> str:
+    """A GitHub-flavoured Markdown table of a small DataFrame."""
+    cols = [str(c) for c in df.columns]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join(lines)

@@ -110,7 +110,7 @@ class Scheduler:
 
     def __init__(self, store: Store, run: str, executor_factory: Callable[[], Executor], max_attempts: int = 3,
                  clock_offset: float = 0.0, on_event: Callable[[str, Outcome, int, int], None] | None = None,
-                 job_timeout: float | None = None, checkpoint_every: int = 50) -> None:
+                 job_timeout: float | None = None, checkpoint_every: int = 50, owns_executor: bool = True) -> None:
         self.store, self.run = store, run
         self.executor_factory = executor_factory
         self.executor: Executor | None = None
@@ -120,6 +120,7 @@ class Scheduler:
         self.job_timeout = job_timeout
         self.checkpoint_every = checkpoint_every
         self.state_file = store.root / "runs" / run / "running.json"
+        self.owns_executor = owns_executor  # False when runs of a sweep share one pool
 
     def wall(self) -> float:
         return time.time() - self.t0
@@ -131,11 +132,11 @@ class Scheduler:
 
     def close(self, cancel: bool = False) -> None:
         """Shut the executor down; with ``cancel`` running jobs are killed, not awaited."""
-        if self.executor is not None:
+        if self.executor is not None and self.owns_executor:
             if cancel:
                 terminate_workers(self.executor)
             self.executor.shutdown(wait=True, cancel_futures=cancel)
-            self.executor = None
+        self.executor = None
         self.state_file.unlink(missing_ok=True)
 
     def _record(self, spec: JobSpec, result: JobResult | None, status: str, error: str = "",

@@ -315,3 +315,26 @@ def load_task(path: str | Path) -> Task:
     except OSError as exc:
         raise TaskError(f"{path}: cannot read the task file ({exc.strerror})") from None
     return parse_task(text, str(path))
+
+
+def apply_overrides(text: str, overrides: list[str]) -> str:
+    """Task text with ``key.path=value`` overrides applied (value parsed as TOML, else taken as a string)."""
+    import tomli_w
+
+    raw = tomllib.loads(text)
+    for item in overrides:
+        if "=" not in item:
+            raise TaskError(f"--set {item!r}: write it as section.key=value, e.g. learner.iterations=100")
+        path, value_text = item.split("=", 1)
+        try:
+            value = tomllib.loads(f"v = {value_text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = value_text
+        *parents, leaf = path.strip().split(".")
+        table = raw
+        for key in parents:
+            table = table.setdefault(key, {})
+            if not isinstance(table, dict):
+                raise TaskError(f"--set {item!r}: {key} is not a table")
+        table[leaf] = value
+    return tomli_w.dumps(raw)

@@ -1,0 +1,182 @@
+"""Figures drawn from the store: learning curves and maps of regions, plans and trajectories.
+
+Each function returns the numbers it drew (a DataFrame or a dict), so what a
+figure shows can be checked against the store's tables.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # non-interactive: figures go to files
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.patches import FancyArrowPatch, Rectangle
+
+from avi_orch.store import Store
+
+X_LABELS = {"samples": "environment samples (steps)", "minutes": "wall time (minutes)"}
+Y_COLUMNS = {"success": ("success_rate", "success rate"), "return": ("discounted_return", "discounted return")}
+
+
+def curve_data(store: Store, runs: list[str], x: str = "samples", y: str = "success") -> pd.DataFrame:
+    """Per task and round: mean and std over the task's runs (seeds), truncated to the shortest run.
+
+    A point (0, 0) is prepended to every curve, as in the paper's figures.
+    """
+    ev = store.table("evaluations")
+    ev = ev[ev.run.isin(runs)]
+    missing = sorted(set(runs) - set(ev.run))
+    if missing:
+        raise ValueError(f"no evaluations for run(s) {', '.join(missing)}; see 'avi-orch runs'")
+    tasks = store.table("runs").set_index("run")["task"]
+    ev = ev.assign(task=ev.run.map(tasks), minutes=ev.wall_seconds / 60.0)
+    ycol = Y_COLUMNS[y][0]
+    rows = []
+    for task, group in ev.groupby("task", sort=False):
+        last = group.groupby("run").iteration.max().min()
+        group = group[group.iteration <= last]
+        rows.append({"task": task, "iteration": 0, "x": 0.0, "y_mean": 0.0, "y_std": 0.0,
+                     "n_runs": group.run.nunique()})
+        for it, g in group.groupby("iteration"):
+            rows.append({"task": task, "iteration": int(it), "x": float(g[x].mean()), "y_mean": float(g[ycol].mean()),
+                         "y_std": float(g[ycol].std(ddof=0)), "n_runs": len(g)})
+    return pd.DataFrame(rows)
+
+
+def plot_curves(store: Store, runs: list[str], out: str | Path, x: str = "samples", y: str = "success") -> pd.DataFrame:
+    """Learning curves: one line per task, mean ± std over its runs as a band."""
+    data = curve_data(store, runs, x, y)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for task, d in data.groupby("task", sort=False):
+        line, = ax.plot(d.x, d.y_mean, marker="o", markersize=3, label=f"{task} ({d.n_runs.max()} runs)")
+        ax.fill_between(d.x, d.y_mean - d.y_std, d.y_mean + d.y_std, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel(X_LABELS[x])
+    ax.set_ylabel(Y_COLUMNS[y][1])
+    ax.set_ylim(-0.02, 1.02 if y == "success" else None)
+    ax.set_title(" vs ".join(data.task.unique()) + f": {Y_COLUMNS[y][1]} (mean ± std)")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return data
+
+
+def _short(name: str) -> str:
+    return name.replace("door", "d").replace("centre", "c").replace("random", "r")
+
+
+def show_map(store: Store, run: str, out: str | Path, iteration: int | None = None, trajectories: int = 5,
+             seed: int = 0) -> dict[str, Any]:
+    """The rooms layout with regions, edges, the plan (with P̂), sampled trajectories and D."""
+    from avi_orch.learners.policy import MLPPolicy
+    from avi_orch.rollouts import task_rollouts
+    from avi_orch.stages import Problem, option_name
+    from avi_orch.task import parse_task
+
+    info = store.run_info(run)
+    if info is None:
+        raise ValueError(f"no run named {run!r}; see 'avi-orch runs'")
+    task = parse_task(info["task"], f"{run}/task.toml")
+    refs = store.run_refs(run)
+    plans = store.table("plans", run=run)
+    if plans.empty:
+        raise ValueError(f"run {run!r} has no plan yet")
+    iteration = int(plans.iteration.max()) if iteration is None else iteration
+    plan = plans[plans.iteration == iteration]
+    if plan.empty:
+        raise ValueError(f"run {run!r} has no round {iteration}; rounds are 1..{int(plans.iteration.max())}")
+    adp = store.table("adp", run=run)
+    adp = adp[adp.iteration == iteration]
+    # the options the run used in that round (a transfer run reuses round-0 "option" refs)
+    problem = Problem(task.problem())
+    names = problem.regions.names
+    opts = refs[refs.stage.isin(["train", "option"]) & refs["round"].isin([iteration, 0])].set_index("edge")["key"]
+    layout = task.layout
+    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    h, w = layout.extent
+    ax.add_patch(Rectangle((0, 0), h, w, color="0.35"))
+    p, r = layout.partition, layout.room_size
+    for a in range(layout.rows):
+        for b in range(layout.cols):
+            ax.add_patch(Rectangle((p * a, p * b), r, r, color="white"))
+    for door in layout.doors:
+        (l0, h0), (l1, h1) = layout.door_rectangle(door)
+        ax.add_patch(Rectangle((l0, l1), h0 - l0, h1 - l1, color="white"))
+    for (l0, l1), (h0, h1) in layout.obstacles:
+        ax.add_patch(Rectangle((l0, l1), h0 - l0, h1 - l1, color="black", label="obstacle"))
+    for i, reg in enumerate(problem.regions.regions):
+        colour = "tab:green" if i == problem.regions.initial else "tab:red" if i == problem.regions.goal else \
+            "tab:blue"
+        ax.add_patch(Rectangle((reg.low[0], reg.low[1]), reg.high[0] - reg.low[0], reg.high[1] - reg.low[1],
+                               fill=True, alpha=0.35, color=colour, lw=1.5))
+        c = reg.centre
+        ax.text(c[0], c[1] + 1.3, _short(reg.name), ha="center", fontsize=6.5, color=colour,
+                bbox={"facecolor": "white", "alpha": 0.7, "pad": 0.5, "lw": 0})
+    dist = refs[(refs.stage == "collect") & (refs["round"] == iteration)]
+    if dist.empty:  # a transfer run draws its start states from the distribution it reused
+        dist = refs[refs.stage == "distribution"]
+    n_points = 0
+    if len(dist):
+        d = store.read(dist.key.iloc[0])
+        n_points = len(d)
+        ax.scatter(d.s0, d.s1, s=2, color="tab:purple", alpha=0.4, label=f"start states D ({n_points})")
+    centres = np.array([reg.centre for reg in problem.regions.regions])
+    plan_edges = []
+    by_region = plan.set_index("region")
+    for q, out_edges in enumerate(problem.edges):
+        for t in out_edges:
+            ax.add_patch(FancyArrowPatch(centres[q], centres[t], arrowstyle="-|>", mutation_scale=8, color="0.6",
+                                         lw=0.6, alpha=0.7, shrinkA=6, shrinkB=6,
+                                         connectionstyle="arc3,rad=0.12"))  # both directions stay visible
+        chosen = by_region.loc[names[q], "target"] if len(out_edges) else ""
+        if chosen and bool(by_region.loc[names[q], "on_plan"]):
+            t = names.index(chosen)
+            row = adp[(adp.source == names[q]) & (adp.target == chosen) & (adp.successor == chosen)]
+            col = "probability" if "probability" in row and row["probability"].notna().any() else "p_low"
+            label = f"P̂ {row[col].iloc[0]:.2f}" if len(row) else "P̂ 0"
+            if col == "p_low" and len(row):
+                label = f"P̂ [{row.p_low.iloc[0]:.2f}, {row.p_up.iloc[0]:.2f}]"
+            ax.add_patch(FancyArrowPatch(centres[q], centres[t], arrowstyle="-|>", mutation_scale=14,
+                                         color="tab:orange", lw=2.5, shrinkA=6, shrinkB=6))
+            mid = (centres[q] + centres[t]) / 2
+            ax.text(mid[0], mid[1], label, fontsize=7, color="tab:orange", ha="center",
+                    bbox={"facecolor": "white", "alpha": 0.8, "pad": 0.5, "lw": 0})
+            plan_edges.append((names[q], chosen, label))
+    drawn = 0
+    if trajectories and all(option_name(names, q, t) in opts.index for q, _, t in problem.options):
+        policies = [MLPPolicy.from_state_dict(store.read(opts[option_name(names, q, t)]))
+                    for q, _, t in problem.options]
+        index = {(q, j): o for o, (q, j, _) in enumerate(problem.options)}
+        choice = np.array([index.get((q, int(j)), -1) for q, j in enumerate(plan.option)])
+        rng = np.random.default_rng(seed)
+        starts = problem.regions.sample_centre(problem.regions.initial, trajectories, rng)
+        ro = task_rollouts(problem.geometry, problem.regions, policies, choice, starts, problem.horizon, record=True)
+        for k in range(trajectories):
+            path = ro.trajectories[: ro.steps[k] + 1, k]
+            ax.plot(path[:, 0], path[:, 1], lw=0.9, color="tab:cyan", alpha=0.9,
+                    label="hierarchical policy" if k == 0 else None)
+            drawn += 1
+    ev = store.table("evaluations", run=run)
+    ev = ev[ev.iteration == iteration]
+    success = f", success {ev.success_rate.iloc[0]:.2f}" if len(ev) else ""
+    ax.set_xlim(-0.5, h + 0.5)
+    ax.set_ylim(-0.5, w + 0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("s0")
+    ax.set_ylabel("s1")
+    ax.set_title(f"{task.name}, round {iteration}{success}\n"
+                 "green: initial, red: goal, orange: plan (P̂: estimated discounted transition)", fontsize=10)
+    handles, _ = ax.get_legend_handles_labels()
+    if handles:
+        ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return {"iteration": iteration, "plan_edges": plan_edges, "distribution_points": n_points,
+            "trajectories": drawn}

@@ -1,0 +1,93 @@
+"""Figures come from the store: the plotted points are the table's numbers."""
+
+import matplotlib.image as mpimg
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from avi_orch import open_store
+from avi_orch.cli import main
+from avi_orch.figures import plot_curves, show_map
+
+from .conftest import JOBS
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory):
+    path = tmp_path_factory.mktemp("fig")
+    runner = CliRunner()
+    for seed in (0, 1):
+        res = runner.invoke(main, ["run", str(JOBS / "four_rooms_tiny.toml"), "--store", str(path), "--workers", "0",
+                                   "--seed", str(seed)])
+        assert res.exit_code == 0, res.output
+    return path
+
+
+def not_blank(png):
+    img = mpimg.imread(png)
+    return img.std() > 0.05 and img.shape[0] > 300
+
+
+def test_curves_plot_the_evaluations_table(tiny_store, tmp_path):
+    store = open_store(tiny_store)
+    runs = ["four-rooms-tiny", "four-rooms-tiny-seed1"]
+    data = plot_curves(store, runs, tmp_path / "c.png")
+    assert not_blank(tmp_path / "c.png")
+    ev = store.table("evaluations")
+    per_round = ev[ev.run.isin(runs)].groupby("iteration").agg(x=("samples", "mean"), y=("success_rate", "mean"),
+                                                                  s=("success_rate", lambda v: v.std(ddof=0)))
+    got = data[data.iteration > 0].set_index("iteration")
+    pd.testing.assert_series_equal(got.x, per_round.x, check_names=False)
+    pd.testing.assert_series_equal(got.y_mean, per_round.y, check_names=False)
+    pd.testing.assert_series_equal(got.y_std, per_round.s, check_names=False)
+    assert (data.n_runs[data.iteration > 0] == 2).all() and data.task.unique().tolist() == ["four-rooms-tiny"]
+    minutes = plot_curves(store, runs, tmp_path / "m.png", x="minutes", y="return")
+    assert minutes.x.max() == pytest.approx(ev[ev.run.isin(runs) & (ev.iteration == 3)].wall_seconds.mean() / 60)
+
+
+def test_map_shows_the_stored_plan_and_distribution(tiny_store, tmp_path):
+    store = open_store(tiny_store)
+    drawn = show_map(store, "four-rooms-tiny", tmp_path / "map.png", iteration=2, trajectories=4)
+    assert not_blank(tmp_path / "map.png")
+    plans = store.table("plans", run="four-rooms-tiny")
+    on_plan = plans[(plans.iteration == 2) & plans.on_plan & (plans.target != "")]
+    assert [(a, b) for a, b, _ in drawn["plan_edges"]] == list(zip(on_plan.region, on_plan.target, strict=True))
+    dist = store.table("distributions", run="four-rooms-tiny")
+    assert drawn["distribution_points"] == (dist.iteration == 2).sum() > 0
+    assert drawn["trajectories"] == 4
+    adp = store.table("adp", run="four-rooms-tiny")
+    first = drawn["plan_edges"][0]
+    p = adp[(adp.iteration == 2) & (adp.source == first[0]) & (adp.successor == first[1])].probability.iloc[0]
+    assert first[2] == f"P̂ {p:.2f}"
+
+
+def test_cli_plot_show_export_and_filters(tiny_store, tmp_path):
+    runner = CliRunner()
+    store = str(tiny_store)
+    res = runner.invoke(main, ["plot", "four-rooms-tiny", "--store", store, "-o", str(tmp_path / "p.png")])
+    assert res.exit_code == 0 and (tmp_path / "p.png").exists()
+    res = runner.invoke(main, ["show", "four-rooms-tiny", "--store", store, "-o", str(tmp_path / "s.png")])
+    assert res.exit_code == 0 and "plan door(0,0)-(0,1)" in res.output
+    assert runner.invoke(main, ["plot", "nope", "--store", store, "-o", str(tmp_path / "x.png")]).exit_code == 2
+    res = runner.invoke(main, ["results", "--store", store, "--task", "four-rooms-tiny", "--iteration", "2",
+                               "--format", "csv"])
+    assert res.exit_code == 0 and len(res.output.strip().splitlines()) == 3  # header + two runs
+    res = runner.invoke(main, ["export", "four-rooms-tiny", "--store", store, "--to", str(tmp_path / "x")])
+    assert res.exit_code == 0
+    jobs = pd.read_parquet(tmp_path / "x" / "jobs.parquet")
+    assert set(jobs.run) == {"four-rooms-tiny"} and "seconds" in jobs
+    assert len(pd.read_parquet(tmp_path / "x" / "evaluations.parquet")) == 3
+
+
+def test_sweep_interleaves_runs_on_one_pool(tmp_path):
+    store = str(tmp_path / "s")
+    res = CliRunner().invoke(main, ["sweep", str(JOBS / "four_rooms_tiny.toml"), "--store", store, "--seeds", "0-1",
+                                    "--set", "avi.rounds=2", "--workers", "2"])
+    assert res.exit_code == 0, res.output
+    s = open_store(store)
+    runs = sorted(s.table("runs").run)
+    assert runs == ["four-rooms-tiny-rounds2-seed0", "four-rooms-tiny-rounds2-seed1"]
+    jobs = s.table("jobs")
+    a, b = (jobs[jobs.run == r] for r in runs)
+    assert b.start.min() < a.end.max() and a.start.min() < b.end.max()  # the runs overlapped
+    assert (s.table("evaluations").groupby("run").iteration.max() == 2).all()

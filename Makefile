@@ -24,11 +24,9 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev,distributed]'
 	touch $@
 
+# Ends by printing the run's evaluations table (read back from the store: open_store('$(STORE)').table('evaluations')).
 pipeline: install
 	$(BIN)/avi-orch run $(TASK) --store $(STORE) $(if $(WORKERS),--workers $(WORKERS))
-	@echo
-	@echo "evaluations table (open_store('$(STORE)').table('evaluations')):"
-	$(BIN)/avi-orch results --store $(STORE) --table evaluations
 
 test: install
 	$(BIN)/pytest

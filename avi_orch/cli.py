@@ -24,6 +24,7 @@ from avi_orch.pipeline import (
 )
 from avi_orch.reports import bound_report, evaluation_summary, format_table
 from avi_orch.scheduler import (
+    DaskExecutor,
     InlineExecutor,
     JobFailed,
     Scheduler,
@@ -55,7 +56,8 @@ def _terminate(signum: int, frame: object) -> None:
 
 def _execute(task_text: str, origin: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
              force: bool, job_timeout: float | None = None, checkpoint_every: int = 50, max_attempts: int = 3,
-             options_from: str | None = None, algorithm: str | None = None) -> None:
+             options_from: str | None = None, algorithm: str | None = None,
+             dask_address: str | None = None) -> None:
     """Run a task (A-AVI or R-AVI from scratch, or a transfer from another run's options) to completion."""
     try:
         task = parse_task(task_text, origin)
@@ -77,7 +79,12 @@ def _execute(task_text: str, origin: str, store_path: str, name: str | None, wor
             _fail(str(exc))
     run = name or (f"{task.name}-from-{options_from}" if options_from else default_run_name(task))
     n_workers = default_workers() if workers is None else workers
-    factory = (lambda: InlineExecutor()) if n_workers == 0 else (lambda: process_pool(n_workers))
+    if dask_address:
+        factory = lambda: DaskExecutor(dask_address)  # noqa: E731
+    elif n_workers == 0:
+        factory = InlineExecutor
+    else:
+        factory = lambda: process_pool(n_workers)  # noqa: E731
     signal.signal(signal.SIGTERM, _terminate)
     origin_note = json.dumps({"run": options_from, "algorithm": task.algorithm}) if options_from else None
     try:
@@ -86,7 +93,8 @@ def _execute(task_text: str, origin: str, store_path: str, name: str | None, wor
             what = (f"transfer from {options_from} with {task.algorithm}" if options_from
                     else f"{task.algorithm}, {task.avi.rounds} rounds")
             click.echo(f"run {run}: task {task.name}, seed {task.seed}, {sum(map(len, task.edges))} options, "
-                       f"{what}, {n_workers or 'inline'} workers, store {store.root}"
+                       f"{what}, {('dask ' + dask_address) if dask_address else (n_workers or 'inline')} "
+                       f"workers, store {store.root}"
                        + (" (resuming)" if offset else ""))
             scheduler = Scheduler(store, run, factory, clock_offset=offset,
                                   on_event=progress_printer(click.echo, sys.stdout.isatty()),
@@ -123,6 +131,9 @@ def _execute(task_text: str, origin: str, store_path: str, name: str | None, wor
 
 def _execution_options(f):
     f = click.option("--workers", type=int, help="Worker processes (default: one per core; 0 runs jobs inline).")(f)
+    f = click.option("--dask", "dask_address", metavar="ADDRESS",
+                     help="Run the jobs on this Dask scheduler (e.g. tcp://10.0.0.5:8786) instead of a local pool; "
+                          "the store must be on a filesystem all Dask workers share.")(f)
     f = click.option("--job-timeout", type=float, help="Seconds after which a running job is killed and retried.")(f)
     f = click.option("--checkpoint-every", type=int, default=50, show_default=True,
                      help="ARS iterations between within-job checkpoints (0: none).")(f)
@@ -139,14 +150,15 @@ def _execution_options(f):
 @click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
 @_execution_options
 def run(task_file: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
-        force: bool, job_timeout: float | None, checkpoint_every: int, max_attempts: int) -> None:
+        force: bool, job_timeout: float | None, checkpoint_every: int, max_attempts: int,
+        dask_address: str | None) -> None:
     """Run TASK_FILE with A-AVI (running it again resumes)."""
     try:
         load_task(task_file)
     except TaskError as exc:
         _fail(str(exc))
     _execute(Path(task_file).read_text(), task_file, store_path, name, workers, seed, force, job_timeout,
-             checkpoint_every, max_attempts)
+             checkpoint_every, max_attempts, dask_address=dask_address)
 
 
 @main.command()
@@ -154,7 +166,7 @@ def run(task_file: str, store_path: str, name: str | None, workers: int | None, 
 @store_option
 @_execution_options
 def resume(run_name: str, store_path: str, workers: int | None, job_timeout: float | None, checkpoint_every: int,
-           max_attempts: int) -> None:
+           max_attempts: int, dask_address: str | None) -> None:
     """Resume RUN_NAME from the task stored with it."""
     try:
         store = open_store(store_path)
@@ -165,7 +177,7 @@ def resume(run_name: str, store_path: str, workers: int | None, job_timeout: flo
         _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
     origin = json.loads(info["options_from"]) if info["options_from"] else {}
     _execute(info["task"], f"{run_name}/task.toml", store_path, run_name, workers, info["seed"], False,
-             job_timeout, checkpoint_every, max_attempts, origin.get("run"), origin.get("algorithm"))
+             job_timeout, checkpoint_every, max_attempts, origin.get("run"), origin.get("algorithm"), dask_address)
 
 
 @main.command()
@@ -179,7 +191,8 @@ def resume(run_name: str, store_path: str, workers: int | None, job_timeout: flo
 @click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
 @_execution_options
 def plan(task_file: str, options_from: str, store_path: str, name: str | None, algorithm: str, force: bool,
-         workers: int | None, job_timeout: float | None, checkpoint_every: int, max_attempts: int) -> None:
+         workers: int | None, job_timeout: float | None, checkpoint_every: int, max_attempts: int,
+         dask_address: str | None) -> None:
     """Re-plan TASK_FILE with the options learned by another run."""
     try:
         load_task(task_file)
@@ -187,7 +200,7 @@ def plan(task_file: str, options_from: str, store_path: str, name: str | None, a
     except (TaskError, StoreError) as exc:
         _fail(str(exc))
     _execute(Path(task_file).read_text(), task_file, store_path, name, workers, None, force, job_timeout,
-             checkpoint_every, max_attempts, options_from, algorithm)
+             checkpoint_every, max_attempts, options_from, algorithm, dask_address)
 
 
 @main.command()

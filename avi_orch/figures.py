@@ -6,6 +6,7 @@ figure shows can be checked against the store's tables.
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -54,11 +55,15 @@ def plot_curves(store: Store, runs: list[str], out: str | Path, x: str = "sample
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for task, d in data.groupby("task", sort=False):
         line, = ax.plot(d.x, d.y_mean, marker="o", markersize=3, label=f"{task} ({d.n_runs.max()} runs)")
-        ax.fill_between(d.x, d.y_mean - d.y_std, d.y_mean + d.y_std, color=line.get_color(), alpha=0.2)
+        low, high = d.y_mean - d.y_std, d.y_mean + d.y_std
+        if y == "success":  # a probability: keep the band inside [0, 1]
+            low, high = low.clip(0, 1), high.clip(0, 1)
+        ax.fill_between(d.x, low, high, color=line.get_color(), alpha=0.2)
     ax.set_xlabel(X_LABELS[x])
     ax.set_ylabel(Y_COLUMNS[y][1])
     ax.set_ylim(-0.02, 1.02 if y == "success" else None)
-    ax.set_title(" vs ".join(data.task.unique()) + f": {Y_COLUMNS[y][1]} (mean ± std)")
+    title = " vs ".join(data.task.unique()) + f": {Y_COLUMNS[y][1]} (mean ± std over runs)"
+    ax.set_title(textwrap.fill(title, 70), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()

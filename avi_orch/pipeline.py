@@ -85,7 +85,7 @@ class AAVI:
         config = {"problem": self.problem, "seed": self.task.seed, **config}
         key = artifact_key(kind, config, inputs)
         refs = {k: ([self._ref(x) for x in v] if isinstance(v, list) else self._ref(v)) for k, v in inputs.items()}
-        return JobSpec(kind, key, str(self.store.root), config, refs, edge, round_)
+        return JobSpec(kind, key, str(self.store.root.resolve()), config, refs, edge, round_)
 
     def _ref(self, key: str | None):
         if key is None:

@@ -64,10 +64,10 @@ def q_values(adp: ADP, values: np.ndarray) -> np.ndarray:
     return adp.R + adp.P @ values
 
 
-def region_max(adp: ADP, q: np.ndarray, v_min: float) -> np.ndarray:
+def region_max(source: np.ndarray, q: np.ndarray, n_states: int, v_min: float) -> np.ndarray:
     """V(i) = max(v_min, max over i's options of q); 0 for regions without options."""
-    best = np.full(adp.n_states, -np.inf)
-    np.maximum.at(best, adp.source, q)
+    best = np.full(n_states, -np.inf)
+    np.maximum.at(best, source, q)
     return np.where(np.isneginf(best), 0.0, np.maximum(best, v_min))
 
 
@@ -78,7 +78,7 @@ def value_iteration(adp: ADP, sweeps: int = 500, v_min: float = -1.0, tolerance:
     """
     values = np.zeros(adp.n_states)
     for sweep in range(1, sweeps + 1):
-        new = region_max(adp, q_values(adp, values), v_min)
+        new = region_max(adp.source, q_values(adp, values), adp.n_states, v_min)
         change = np.abs(new - values).max()
         values = new
         if tolerance > 0 and change <= tolerance:
@@ -86,16 +86,20 @@ def value_iteration(adp: ADP, sweeps: int = 500, v_min: float = -1.0, tolerance:
     return values, sweeps
 
 
+def first_argmax(source: np.ndarray, j: np.ndarray, q: np.ndarray, n_states: int) -> np.ndarray:
+    """Per region, the out-edge index j of the first option attaining the maximum q; -1 without options."""
+    policy = np.full(n_states, -1)
+    best = np.full(n_states, -np.inf)
+    for o in range(len(q)):  # options are in (source, j) order, so strict > keeps the lowest j
+        if q[o] > best[source[o]]:
+            best[source[o]] = q[o]
+            policy[source[o]] = j[o]
+    return policy
+
+
 def greedy_policy(adp: ADP, values: np.ndarray) -> np.ndarray:
     """π(i) = the first option of i attaining the maximum Q (ties → lowest j); -1 without options."""
-    q = q_values(adp, values)
-    policy = np.full(adp.n_states, -1)
-    best = np.full(adp.n_states, -np.inf)
-    for o in range(len(q)):  # options are in (source, j) order, so strict > keeps the lowest j
-        if q[o] > best[adp.source[o]]:
-            best[adp.source[o]] = q[o]
-            policy[adp.source[o]] = adp.j[o]
-    return policy
+    return first_argmax(adp.source, adp.j, q_values(adp, values), adp.n_states)
 
 
 def plan_path(policy: np.ndarray, edges: Edges, start: int) -> list[int]:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from avi_orch.planning import ADP
+from avi_orch.planning import ADP, first_argmax, region_max
 from avi_orch.regions import Edges
 
 
@@ -67,12 +67,6 @@ def bounds_from_samples(per_state_p: np.ndarray, per_state_r: np.ndarray) -> tup
     return per_state_p.min(0), per_state_p.max(0), per_state_r.min(), per_state_r.max()
 
 
-def _backup(q_src: np.ndarray, n_states: int, v_min: float) -> np.ndarray:
-    best = np.full(n_states, -np.inf)
-    np.maximum.at(best, q_src[0], q_src[1])
-    return np.where(np.isneginf(best), 0.0, np.maximum(best, v_min))
-
-
 def robust_q(bounds: ADPBounds, values: np.ndarray, lower: bool) -> np.ndarray:
     """Pessimistic (lower) or optimistic (upper) Q: each successor's probability bound is chosen by its value's sign."""
     if lower:
@@ -88,8 +82,8 @@ def robust_value_iteration(bounds: ADPBounds, sweeps: int = 500, v_min: float = 
     v_low = np.zeros(bounds.n_states)
     v_up = np.zeros(bounds.n_states)
     for sweep in range(1, sweeps + 1):
-        new_low = _backup((bounds.source, robust_q(bounds, v_low, True)), bounds.n_states, v_min)
-        new_up = _backup((bounds.source, robust_q(bounds, v_up, False)), bounds.n_states, v_min)
+        new_low = region_max(bounds.source, robust_q(bounds, v_low, True), bounds.n_states, v_min)
+        new_up = region_max(bounds.source, robust_q(bounds, v_up, False), bounds.n_states, v_min)
         change = max(np.abs(new_low - v_low).max(), np.abs(new_up - v_up).max())
         v_low, v_up = new_low, new_up
         if tolerance > 0 and change <= tolerance:
@@ -104,14 +98,7 @@ def conservative_policy(bounds: ADPBounds, v_low: np.ndarray) -> np.ndarray:
     sign-dependent choice as inside value iteration, which is identical when
     values are ≥ 0 and correct when they are not.
     """
-    q = robust_q(bounds, v_low, True)
-    policy = np.full(bounds.n_states, -1)
-    best = np.full(bounds.n_states, -np.inf)
-    for o in range(len(q)):
-        if q[o] > best[bounds.source[o]]:
-            best[bounds.source[o]] = q[o]
-            policy[bounds.source[o]] = bounds.j[o]
-    return policy
+    return first_argmax(bounds.source, bounds.j, robust_q(bounds, v_low, True), bounds.n_states)
 
 
 @dataclass

@@ -82,6 +82,38 @@ def terminate_workers(executor: Executor | None) -> None:
         proc.join(timeout=5)
 
 
+class DaskExecutor(Executor):
+    """Jobs on a Dask ``distributed`` cluster, through the client's ``concurrent.futures`` executor.
+
+    The store must be on a filesystem every Dask worker sees at the same path.
+    Dask's nannies already start workers with one BLAS thread; torch is pinned
+    here. Per-job timeouts are not applied on Dask (its futures do not report
+    when they start running).
+    """
+
+    def __init__(self, address: str | Any) -> None:
+        from distributed import Client
+
+        self.owns_client = isinstance(address, str)
+        self.client = Client(address) if self.owns_client else address
+        self.client.run(_pin_torch_threads)
+        self._executor = self.client.get_executor(pure=False)  # attempts of one job are distinct tasks
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
+        return self._executor.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        self._executor.shutdown(wait=wait and not cancel_futures)
+        if self.owns_client:
+            self.client.close()
+
+
+def _pin_torch_threads() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
@@ -204,6 +236,11 @@ class Scheduler:
                     except BrokenProcessPool:
                         self._restart_pool([spec], futures, started, "worker process died (BrokenProcessPool)")
                         break
+                    except Exception as exc:  # e.g. a Dask worker lost with the job (KilledWorker)
+                        started.pop(spec.key, None)
+                        self._record(spec, None, "failed", f"{type(exc).__name__}: {exc}")
+                        self._retry(spec, f"{type(exc).__name__}: {exc}", futures)
+                        continue
                     started.pop(spec.key, None)
                     if result.ref is None:
                         self._record(spec, result, "failed", result.error)

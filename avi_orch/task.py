@@ -285,6 +285,8 @@ def parse_task(text: str, origin: str = "<task>") -> Task:
         raise TaskError("learner.kind: only \"ars\" is available for rooms")
     learner = _dataclass_from(ARSConfig, learner_raw, "learner.")
     _positive(learner, "learner.", ("iterations", "directions", "top", "noise", "step_size", "success_bonus"))
+    if learner.crash_penalty < 0:
+        raise TaskError("learner.crash_penalty: must be >= 0 (0 is the reference)")
     if learner.top > learner.directions:
         raise TaskError("learner.top: must not exceed learner.directions")
     if learner.normalization not in ("per-dimension", "none"):

@@ -88,7 +88,7 @@ def main() -> None:
                      "samples to 0.9 (mean)": f"{hits.mean():,.0f}" if len(hits) else "—",
                      "samples per run": f"{last.samples.mean():,.0f}"})
     summary = pd.DataFrame(rows)
-    lines = [f"# Rooms experiments ({args.seeds} seeds, {args.rounds} rounds, {args.iterations} ARS iterations "
+    lines = [f"# Rooms experiments (seeds {args.seeds}, {args.rounds} rounds, {args.iterations} ARS iterations "
              "per option per round)", "", markdown_table(summary), ""]
     for fig, stems_ in FIGURES.items():
         runs = [r for s in stems_ for r in runs_of[s]]

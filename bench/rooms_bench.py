@@ -49,7 +49,7 @@ def ars_throughput(seconds: float = 4.0) -> tuple[float, float]:
     geometry, regions = RoomsGeometry(layout), doorway_regions(layout)
     rng = np.random.default_rng(0)
     policy = MLPPolicy.initial((2, 30, 30, 2), np.array([1.0, np.pi / 2]), rng)
-    cfg = ARSConfig(iterations=20, paired_starts=True, crash_penalty=10.0)
+    cfg = ARSConfig(iterations=20)  # the shipped settings
     samples, iterations, t0 = 0, 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         policy, n = train_ars(policy, cfg, geometry, regions, 1, 3, lambda k, r: regions.sample_centre(1, k, r),

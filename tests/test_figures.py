@@ -88,6 +88,7 @@ def test_sweep_interleaves_runs_on_one_pool(tmp_path):
     runs = sorted(s.table("runs").run)
     assert runs == ["four-rooms-tiny-rounds2-seed0", "four-rooms-tiny-rounds2-seed1"]
     jobs = s.table("jobs")
-    a, b = (jobs[jobs.run == r] for r in runs)
-    assert b.start.min() < a.end.max() and a.start.min() < b.end.max()  # the runs overlapped
+    first, second = sorted((jobs[jobs.run == r] for r in runs), key=lambda j: j.end.max())
+    # interleaved: the second run's jobs started before the first run had finished
+    assert second.start.min() < first.end.max(), jobs[["run", "kind", "start", "end"]].to_string()
     assert (s.table("evaluations").groupby("run").iteration.max() == 2).all()

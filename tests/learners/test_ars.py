@@ -23,7 +23,7 @@ def test_ars_improves_a_simple_edge():
     rng = np.random.default_rng(4)
     policy = MLPPolicy.initial((2, 30, 30, 2), SCALE, rng)
     before = success_rate(policy, geometry, regions, 1, 3, np.random.default_rng(0))
-    cfg = ARSConfig(iterations=40, paired_starts=True, crash_penalty=10.0)
+    cfg = ARSConfig(iterations=40)
     policy, samples = train_ars(policy, cfg, geometry, regions, 1, 3, lambda n, r: regions.sample_centre(1, n, r),
                                 rng, 20, 0.99)
     after = success_rate(policy, geometry, regions, 1, 3, np.random.default_rng(0))

@@ -24,6 +24,7 @@ from avi_orch.store import Store, StoreError, artifact_key
 from avi_orch.task import Task
 
 Echo = Callable[[str], None]
+KINDS = ("train", "estimate", "plan", "collect", "evaluate")
 
 
 class RunError(RuntimeError):
@@ -197,19 +198,23 @@ def run_status(store: Store, run: str) -> str:
     if info is None:
         raise RunError(f"no run named {run!r} in {store.root}; see 'avi-orch runs'")
     task = parse_task(info["task"], f"{run}/task.toml")
+    origin = json.loads(info["options_from"]) if info["options_from"] else {}
+    # a transfer with R-AVI is one estimate, plan and evaluate job; otherwise full rounds
+    expected = 3 if origin.get("algorithm") == "r-avi" else expected_jobs(task)
+    rounds = 1 if origin.get("algorithm") == "r-avi" else task.avi.rounds
     jobs = store.table("jobs", run=run)
     refs = store.run_refs(run)
     rounds_done = int(refs.loc[refs.stage == "evaluate", "round"].max()) if (refs.stage == "evaluate").any() else 0
-    done_keys = set(refs["key"])
+    done_keys = set(refs.loc[refs.stage.isin(KINDS), "key"])
     running_file = store.root / "runs" / run / "running.json"
     running = json.loads(running_file.read_text()) if running_file.exists() and info["status"] == "running" else []
     failed = jobs[jobs.status == "failed"]
     lines = [
         f"run {run}: task {info['task_name']}, seed {info['seed']}, status {info['status']}",
-        f"rounds done: {rounds_done}/{task.avi.rounds}",
+        f"rounds done: {rounds_done}/{rounds}" + (f" (options from run {origin['run']})" if origin else ""),
         f"jobs: {len(done_keys)} done ({int((jobs.status == 'done').sum())} executed here, the rest found in the "
         f"store), {len(running)} running, {failed['key'].nunique()} failed at least once, "
-        f"{max(expected_jobs(task) - len(done_keys) - len(running), 0)} pending",
+        f"{max(expected - len(done_keys) - len(running), 0)} pending",
         f"attempts: {len(jobs)} executions, {int((jobs.status == 'interrupted').sum())} interrupted",
     ]
     for job in running:

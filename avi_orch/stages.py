@@ -340,9 +340,10 @@ def collect(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
         cur = target
     rows = [pd.DataFrame({"region": names[q], "s0": s[:, 0], "s1": s[:, 1], "added": spec.round})
             for q, s in new.items() if len(s)]
-    df = pd.concat(([old] if old is not None else []) + rows, ignore_index=True) if rows or old is not None \
-        else pd.DataFrame({"region": pd.Series(dtype=str), "s0": pd.Series(dtype=float),
-                           "s1": pd.Series(dtype=float), "added": pd.Series(dtype=np.int64)})
+    parts = ([old] if old is not None else []) + rows  # D_{i+1} = D_i ∪ new_i
+    df = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(
+        {"region": pd.Series(dtype=str), "s0": pd.Series(dtype=float), "s1": pd.Series(dtype=float),
+         "added": pd.Series(dtype=np.int64)})
     return df, {"samples": samples, "added": int(sum(len(s) for s in new.values()))}
 
 

@@ -1,4 +1,5 @@
 import os
+import subprocess
 
 import pandas as pd
 import pytest
@@ -71,3 +72,36 @@ def test_lookup_by_key_and_tables(tmp_path):
         ["r1", 1, 10, 0.5, 12.5]]
     assert store.table("runs")["run"].tolist() == ["r1"]
     assert store.table("catalog")["key"].tolist() == [ref.key]
+
+
+def test_clean_tmp_removes_only_dead_writers_files(tmp_path):
+    store = Store(tmp_path)
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    (tmp_path / "tmp" / f"abc.{dead.pid}.1.parquet").write_bytes(b"half")
+    (tmp_path / "tmp" / f"abc.{os.getpid()}.2.parquet").write_bytes(b"in progress")
+    (tmp_path / "checkpoints" / f"key.{dead.pid}.tmp").write_bytes(b"half")
+    assert store.clean_tmp() == 2
+    assert [f.name for f in (tmp_path / "tmp").iterdir()] == [f"abc.{os.getpid()}.2.parquet"]
+
+
+def test_gc_lists_then_removes_unreferenced_artifacts(tmp_path):
+    from click.testing import CliRunner
+
+    from avi_orch.cli import main
+
+    store = Store(tmp_path)
+    store.create_run("r", "t", "h", 0, "")
+    kept = write_payload(tmp_path, "adp", "a" * 32, pd.DataFrame({"x": [1]}))
+    orphan = write_payload(tmp_path, "adp", "b" * 32, pd.DataFrame({"x": [2]}))
+    for ref in (kept, orphan):
+        store.commit(ref, [], {}, {})
+    store.add_ref("r", kept.key, "estimate", "", 1, 0.0)
+    runner = CliRunner()
+    dry = runner.invoke(main, ["gc", "--store", str(tmp_path)])
+    assert dry.exit_code == 0 and orphan.key in dry.output and kept.key not in dry.output
+    assert (tmp_path / orphan.path).exists()
+    real = runner.invoke(main, ["gc", "--store", str(tmp_path), "--yes"])
+    assert real.exit_code == 0 and "removed 1" in real.output
+    assert not (tmp_path / orphan.path).exists() and (tmp_path / kept.path).exists()
+    assert store.ref(orphan.key) is None and store.ref(kept.key) is not None

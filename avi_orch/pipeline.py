@@ -291,6 +291,7 @@ def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, ech
     import threading
 
     status: dict[str, str] = {}
+    Store(store_root).close()  # create the catalog once, before the threads open it together
 
     def one(run: str, task: Task) -> None:
         store = Store(store_root)

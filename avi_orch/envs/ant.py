@@ -1,0 +1,180 @@
+"""MuJoCo ant mazes (facts §6): AntMaze, AntPush and AntFall on the current ``mujoco`` bindings.
+
+The HIRO ant is Gymnasium's ``ant.xml`` with the settings of facts §6.1a
+changed through ``mujoco.MjSpec``: timestep 0.02 s, the reference's contact
+softness, motors with ctrlrange ±30 and gear 1, a plain floor and no camera.
+Mazes are data: a structure grid (1 wall, 0 free, r robot, M movable block,
+-1 chasm) scaled by 8, walls 4 high; AntFall stands on platforms 4 high.
+
+Status: environments only (issue #5 is open). The TD3 learner and the ant
+pipeline are not written yet.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+SCALING = 8.0
+WALL_HEIGHT = 4.0
+FRAME_SKIP = 5  # control period 0.1 s
+
+
+@dataclass(frozen=True)
+class MazeSpec:
+    name: str
+    structure: tuple[tuple[Any, ...], ...]
+    block: str = ""  # "" | "push" (slides x, y) | "fall" (slides y, falls z)
+    elevated: bool = False
+    horizon: int = 500
+
+
+R, M, C = "r", "M", -1
+MAZES = {
+    "AntMaze": MazeSpec("AntMaze", ((1, 1, 1, 1, 1), (1, R, 0, 0, 1), (1, 1, 1, 0, 1), (1, 0, 0, 0, 1),
+                                    (1, 1, 1, 1, 1))),
+    "AntPush": MazeSpec("AntPush", ((1, 1, 1, 1, 1), (1, 0, R, 1, 1), (1, 0, M, 0, 1), (1, 1, 0, 1, 1),
+                                    (1, 1, 1, 1, 1)), block="push"),
+    "AntFall": MazeSpec("AntFall", ((1, 1, 1, 1), (1, R, 0, 1), (1, 0, M, 1), (1, C, C, 1), (1, 0, 0, 1),
+                                    (1, 1, 1, 1)), block="fall", elevated=True),
+}
+
+
+def cell_centres(maze: MazeSpec) -> dict[tuple[int, int], tuple[float, float]]:
+    """World (x, y) of each cell: row → y, column → x, the robot cell at the origin (facts §6.1)."""
+    (ri, rj), = [(i, j) for i, row in enumerate(maze.structure) for j, v in enumerate(row) if v == R]
+    return {(i, j): (SCALING * (j - rj), SCALING * (i - ri)) for i, row in enumerate(maze.structure)
+            for j, _ in enumerate(row)}
+
+
+def ant_xml_path() -> str:
+    return os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "ant.xml")
+
+
+def build_spec(maze: MazeSpec) -> mujoco.MjSpec:
+    spec = mujoco.MjSpec.from_file(ant_xml_path())
+    spec.option.timestep = 0.02
+    spec.default.geom.solref = [0.02, 1.0]
+    spec.default.geom.solimp = [0.995, 0.995, 0.01, 0.5, 2.0] if maze.block else [0.8, 0.8, 0.01, 0.5, 2.0]
+    for act in spec.actuators:
+        act.gear[0] = 1.0
+        act.ctrlrange = [-30.0, 30.0]
+    for cam in list(spec.cameras):
+        spec.delete(cam)
+    floor = next(g for g in spec.geoms if g.name == "floor")
+    floor.material = ""
+    base = WALL_HEIGHT if maze.elevated else 0.0
+    torso = next(b for b in spec.bodies if b.name == "torso")
+    torso.pos = [0.0, 0.0, 0.75 + base]
+    half = SCALING / 2
+    world = spec.worldbody
+    for (i, j), (x, y) in cell_centres(maze).items():
+        v = maze.structure[i][j]
+        if maze.elevated and v != C:
+            world.add_geom(name=f"platform_{i}_{j}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[half, half, base / 2],
+                           pos=[x, y, base / 2], conaffinity=1, rgba=[0.6, 0.6, 0.6, 1])
+        if v == 1:
+            world.add_geom(name=f"wall_{i}_{j}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                           size=[half, half, WALL_HEIGHT / 2], pos=[x, y, base + WALL_HEIGHT / 2], conaffinity=1,
+                           rgba=[0.4, 0.4, 0.4, 1])
+        if v == M:
+            shrink = 0.99 if maze.block == "fall" else 1.0
+            body = world.add_body(name="block", pos=[x, y, base + WALL_HEIGHT / 2])
+            axes = [(1, 0, 0), (0, 1, 0)] if maze.block == "push" else [(0, 1, 0), (0, 0, 1)]
+            ranges = [None, None] if maze.block == "push" else [(-SCALING, SCALING), (-WALL_HEIGHT, 0.0)]
+            for k, (axis, rng) in enumerate(zip(axes, ranges, strict=True)):
+                joint = body.add_joint(name=f"block_slide_{k}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=list(axis),
+                                       damping=0.0, armature=0.0)
+                joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE if rng else mujoco.mjtLimited.mjLIMITED_FALSE
+                if rng:
+                    joint.range = list(rng)
+            body.add_geom(name="block_geom", type=mujoco.mjtGeom.mjGEOM_BOX,
+                          size=[half * shrink, half * shrink, WALL_HEIGHT / 2],
+                          mass=0.0002 if maze.block == "push" else 0.001, conaffinity=1, rgba=[0.9, 0.5, 0.1, 1])
+    return spec
+
+
+class AntMazeEnv(gym.Env):
+    """The ant in a maze: observation qpos[:15(+2)] + qvel[:14(+2)] + [0.001 t] (30 or 34 dims).
+
+    Reward 1 (the paper's, not the code's 100) on entering the goal rectangle
+    over the torso xy; the episode ends there or after ``horizon + 1`` steps.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, maze: str = "AntMaze", goal: tuple[tuple[float, float], tuple[float, float]] | None = None,
+                 horizon: int | None = None, render_mode: str | None = None) -> None:
+        if maze not in MAZES:
+            raise ValueError(f"maze: unknown maze {maze!r}; choose one of {sorted(MAZES)}")
+        self.maze = MAZES[maze]
+        self.model = build_spec(self.maze).compile()
+        self.data = mujoco.MjData(self.model)
+        self.n_block = 2 if self.maze.block else 0
+        self.init_qpos = self.data.qpos.copy()
+        self.horizon = horizon or self.maze.horizon
+        self.goal = np.array(goal or GOALS[maze], dtype=float)
+        self.render_mode = render_mode
+        obs_dim = 15 + self.n_block + 14 + self.n_block + 1
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float64)
+        self.action_space = gym.spaces.Box(-30.0, 30.0, shape=(8,), dtype=np.float64)
+        self._t = 0
+        self._renderer: Any = None
+
+    def _obs(self) -> np.ndarray:
+        q, v, n = self.data.qpos, self.data.qvel, self.n_block
+        return np.concatenate([q[:15 + n], v[:14 + n], [0.001 * self._t]])
+
+    def _in_goal(self) -> bool:
+        xy = self.data.qpos[:2]
+        return bool(np.all(xy >= self.goal[0]) and np.all(xy <= self.goal[1]))
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.model, self.data)
+        qpos = self.init_qpos.copy()
+        qpos[:15] += self.np_random.uniform(-0.1, 0.1, size=15)
+        qpos[15:] = 0.0  # block displacements
+        self.data.qpos[:] = qpos
+        self.data.qvel[:] = 0.1 * self.np_random.standard_normal(self.model.nv)
+        self.data.qvel[14:] = 0.0
+        if options and "xy" in options:  # a start sample: torso xy (and the block displacements)
+            start = np.asarray(options["xy"], dtype=float)
+            self.data.qpos[:2] = start[:2]
+            if self.n_block and len(start) >= 4:
+                self.data.qpos[15:17] = start[2:4]
+        mujoco.mj_forward(self.model, self.data)
+        self._t = 0
+        return self._obs(), {}
+
+    def step(self, action: np.ndarray):
+        was_in_goal = self._in_goal()
+        self.data.ctrl[:] = np.clip(action, -30.0, 30.0)
+        mujoco.mj_step(self.model, self.data, nstep=FRAME_SKIP)
+        self._t += 1
+        reached = self._in_goal() and not was_in_goal
+        truncated = not reached and self._t > self.horizon
+        return self._obs(), float(reached), reached, truncated, {"xy": self.data.qpos[:2].copy()}
+
+    def render(self) -> np.ndarray:
+        if self._renderer is None:
+            try:
+                self._renderer = mujoco.Renderer(self.model, 480, 480)
+            except Exception as exc:  # no OpenGL context (set MUJOCO_GL=egl where EGL exists)
+                raise RuntimeError(f"rendering needs an OpenGL context ({exc}); set MUJOCO_GL=egl or osmesa, "
+                                   "or draw the top-down map instead") from None
+        self._renderer.update_scene(self.data)
+        return self._renderer.render()
+
+
+# goal rectangles (x-range, y-range) -> as (low corner, high corner), facts §6.2-6.4
+GOALS = {
+    "AntMaze": ((-1.0, 15.0), (1.0, 17.0)),
+    "AntPush": ((-0.5, 18.5), (0.5, 19.5)),
+    "AntFall": ((-0.5, 26.5), (0.5, 27.5)),
+}

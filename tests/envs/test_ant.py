@@ -1,0 +1,75 @@
+"""The ant mazes on real MuJoCo physics (issue #5 groundwork: environments only)."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from avi_orch.envs.ant import MAZES, AntMazeEnv, cell_centres
+
+
+@pytest.mark.parametrize("maze, dims", [("AntMaze", 30), ("AntPush", 34), ("AntFall", 34)])
+def test_envs_build_reset_and_step(maze, dims):
+    env = AntMazeEnv(maze)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (dims,) and env.model.opt.timestep == 0.02
+    assert np.allclose(env.model.actuator_ctrlrange, [-30, 30]) and np.allclose(env.model.actuator_gear[:, 0], 1)
+    assert abs(obs[0]) <= 0.1 and abs(obs[1]) <= 0.1  # torso starts at the robot cell ± 0.1
+    for _ in range(20):
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+    n = env.n_block
+    np.testing.assert_array_equal(obs[:15 + n], env.data.qpos[:15 + n])
+    np.testing.assert_array_equal(obs[15 + n:29 + 2 * n], env.data.qvel[:14 + n])
+    assert obs[-1] == pytest.approx(0.02) and reward == 0.0 and not terminated
+
+
+def test_maze_geometry_follows_the_structure():
+    centres = cell_centres(MAZES["AntMaze"])
+    assert centres[(1, 1)] == (0.0, 0.0) and centres[(3, 1)] == (0.0, 16.0) and centres[(1, 3)] == (16.0, 0.0)
+    env = AntMazeEnv("AntMaze")
+    walls = [env.model.geom(i).name for i in range(env.model.ngeom) if env.model.geom(i).name.startswith("wall")]
+    assert len(walls) == sum(v == 1 for row in MAZES["AntMaze"].structure for v in row)
+
+
+def test_push_block_moves_when_pushed():
+    env = AntMazeEnv("AntPush")
+    env.reset(seed=0)
+    # put the torso just south of the block (block centred at (0, 8), 8x8) and drive it north
+    env.data.qpos[:3] = [0.0, 3.2, 0.75]
+    env.data.qvel[:2] = [0.0, 8.0]
+    mujoco.mj_forward(env.model, env.data)
+    before = env.data.qpos[15:17].copy()
+    for _ in range(5):
+        env.step(np.zeros(8))
+    assert env.data.qpos[16] - before[1] > 0.05  # the block slid north
+
+
+def test_fall_block_drops_into_the_chasm():
+    env = AntMazeEnv("AntFall")
+    env.reset(seed=0)
+    assert env.data.qpos[16] == 0.0
+    env.data.qpos[15] = 8.0  # slide the block north over the chasm (y-slide limit)
+    mujoco.mj_forward(env.model, env.data)
+    for _ in range(30):
+        env.step(np.zeros(8))
+    assert env.data.qpos[16] == pytest.approx(-4.0, abs=0.1)  # it fell to the chasm floor, level with the path
+
+
+def test_goal_reward_is_one():
+    env = AntMazeEnv("AntMaze", horizon=10)
+    env.reset(seed=0)
+    env.data.qpos[:2] = [0.0, 14.9]
+    env.data.qvel[:2] = [0.0, 5.0]
+    mujoco.mj_forward(env.model, env.data)
+    rewards = [env.step(np.zeros(8))[1] for _ in range(3)]
+    assert 1.0 in rewards
+
+
+def test_rendering_without_gl_fails_clearly():
+    env = AntMazeEnv("AntMaze", render_mode="rgb_array")
+    env.reset(seed=0)
+    try:
+        frame = env.render()
+    except RuntimeError as exc:
+        assert "OpenGL" in str(exc)
+    else:
+        assert frame.shape == (480, 480, 3)

@@ -15,7 +15,7 @@ def test_envs_build_reset_and_step(maze, dims):
     assert np.allclose(env.model.actuator_ctrlrange, [-30, 30]) and np.allclose(env.model.actuator_gear[:, 0], 1)
     assert abs(obs[0]) <= 0.1 and abs(obs[1]) <= 0.1  # torso starts at the robot cell ± 0.1
     for _ in range(20):
-        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        obs, reward, terminated, _, _ = env.step(env.action_space.sample())
     n = env.n_block
     np.testing.assert_array_equal(obs[:15 + n], env.data.qpos[:15 + n])
     np.testing.assert_array_equal(obs[15 + n:29 + 2 * n], env.data.qvel[:14 + n])

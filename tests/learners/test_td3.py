@@ -1,0 +1,72 @@
+"""TD3 learner (issue #5 groundwork): it improves a trivial edge, and its state round-trips exactly."""
+
+import io
+
+import numpy as np
+import torch
+
+from avi_orch.learners.td3 import TD3, TD3Config
+
+CFG = TD3Config(hidden=(64, 64), exploration_std=0.3, target_noise=0.1, target_noise_clip=0.3, buffer_size=5000,
+                gamma=0.9)
+
+
+def episode(agent, explore, train, rng, warmup=False):
+    """A 1-D edge: start at 0, the target region is x >= 1; x' = x + 0.1 a, reward -|x' - 1|.
+
+    As an option's episode, it ends on entering the target or after 20 steps.
+    """
+    x, total = np.zeros(1, np.float32), 0.0
+    for _ in range(20):
+        a = rng.uniform(-1, 1, size=1) if warmup else agent.act(x, explore)
+        nx = x + 0.1 * a.astype(np.float32)
+        r = -abs(float(nx[0]) - 1.0)
+        reached = bool(nx[0] >= 1.0)
+        agent.buffer.add(x, a, r, nx, reached)
+        if train:
+            agent.update()
+        x, total = nx, total + r
+        if reached:
+            break
+    return total
+
+
+def run(agent, episodes, rng):
+    for _ in range(episodes):
+        episode(agent, True, True, rng)
+
+
+def test_td3_improves_a_trivial_edge():
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    agent = TD3(1, 1, 1.0, CFG, seed=0)
+    before = episode(agent, False, False, rng)
+    for _ in range(10):
+        episode(agent, True, False, rng, warmup=True)
+    run(agent, 60, rng)
+    after = episode(agent, False, False, rng)
+    assert after > before + 5 and after > -6  # the optimum is -4.5 (full speed), standing still -20
+
+
+def test_state_round_trip_continues_bit_identically():
+    torch.set_num_threads(1)
+    a = TD3(1, 1, 1.0, CFG, seed=1)
+    rng_a = np.random.default_rng(1)
+    for _ in range(5):
+        episode(a, True, False, rng_a, warmup=True)
+    run(a, 3, rng_a)
+    blob = io.BytesIO()
+    torch.save(a.state(), blob)
+    env_state = rng_a.bit_generator.state
+    run(a, 3, rng_a)  # uninterrupted
+
+    b = TD3(1, 1, 1.0, CFG, seed=99)  # a fresh process would build it with any seed, then load
+    blob.seek(0)
+    b.load_state(torch.load(blob, weights_only=True))
+    rng_b = np.random.default_rng()
+    rng_b.bit_generator.state = env_state
+    run(b, 3, rng_b)
+    for (k, p), q in zip(a.actor.state_dict().items(), b.actor.state_dict().values(), strict=True):
+        assert torch.equal(p, q), k
+    assert len(a.buffer) == len(b.buffer) > 0
+    np.testing.assert_array_equal(a.buffer.obs, b.buffer.obs)

@@ -185,3 +185,40 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
     plt.close(fig)
     return {"iteration": iteration, "plan_edges": plan_edges, "distribution_points": n_points,
             "trajectories": drawn}
+
+
+def ant_map(maze: str, out: str | Path) -> dict[str, Any]:
+    """A top-down map of an ant maze and its regions, drawn from the layout (needs no OpenGL)."""
+    from avi_orch.envs.ant import ANT_EDGES, ANT_REGIONS, MAZES, SCALING, cell_centres
+
+    spec = MAZES[maze]
+    fig, ax = plt.subplots(figsize=(6, 6))
+    half = SCALING / 2
+    counts = {"wall": 0, "chasm": 0, "block": 0}
+    for (i, j), (x, y) in cell_centres(spec).items():
+        v = spec.structure[i][j]
+        style = {1: ("0.35", "wall"), -1: ("black", "chasm"), "M": ("tab:orange", "block")}.get(v)
+        if style:
+            ax.add_patch(Rectangle((x - half, y - half), SCALING, SCALING, color=style[0]))
+            counts[style[1]] += 1
+    regions = ANT_REGIONS[maze]
+    for k, r in enumerate(regions):
+        colour = "tab:green" if k == 0 else "tab:red" if k == len(regions) - 1 else "tab:blue"
+        ax.add_patch(Rectangle(r.low, r.high[0] - r.low[0], r.high[1] - r.low[1], color=colour, alpha=0.6))
+        ax.text(r.centre[0], r.centre[1] + 1.2, r.name, ha="center", fontsize=8, color=colour)
+    for q, targets in enumerate(ANT_EDGES[maze]):
+        for t in targets:
+            ax.add_patch(FancyArrowPatch(regions[q].centre, regions[t].centre, arrowstyle="-|>", mutation_scale=10,
+                                         color="0.5", lw=0.8, shrinkA=4, shrinkB=4))
+    xs = [c[0] for c in cell_centres(spec).values()]
+    ys = [c[1] for c in cell_centres(spec).values()]
+    ax.set_xlim(min(xs) - half, max(xs) + half)
+    ax.set_ylim(min(ys) - half, max(ys) + half)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (torso)")
+    ax.set_ylabel("y (torso)")
+    ax.set_title(f"{maze}: walls grey, chasm black, movable block orange\ngreen: initial, red: goal", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return counts

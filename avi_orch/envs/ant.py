@@ -178,3 +178,69 @@ GOALS = {
     "AntPush": ((-0.5, 18.5), (0.5, 19.5)),
     "AntFall": ((-0.5, 26.5), (0.5, 27.5)),
 }
+
+
+# ----------------------------------------------------------------------------- regions (facts §6.2-6.4)
+# Each region: torso-xy box, the half-extent of its default start sampler around the centre, and the
+# block displacement of its default start sample (a fixed value or a (low, high) range per joint).
+@dataclass(frozen=True)
+class AntRegion:
+    name: str
+    low: tuple[float, float]
+    high: tuple[float, float]
+    half: tuple[float, float]
+    block: tuple[Any, Any] = (0.0, 0.0)
+
+    @property
+    def centre(self) -> np.ndarray:
+        return (np.array(self.low) + np.array(self.high)) / 2
+
+
+ANT_REGIONS: dict[str, list[AntRegion]] = {
+    "AntMaze": [
+        AntRegion("start", (-1, -1), (1, 1), (0.1, 0.1)),
+        AntRegion("r1", (13, 1), (15, 3), (1, 1)),
+        AntRegion("r2", (13, 13), (15, 15), (1, 1)),
+        AntRegion("goal", (-1, 15), (1, 17), (1, 1)),
+    ],
+    "AntPush": [
+        AntRegion("start", (-0.5, -0.5), (0.5, 0.5), (0.1, 0.1)),
+        AntRegion("bottom-left", (-10, -0.5), (-9, 0.5), (0.5, 0.5)),
+        AntRegion("top-left", (-10, 9), (-9, 10), (0.5, 0.5)),
+        # Q18 fix: the block's x displacement is drawn on its own from [1.9, 2.1], not from an
+        # interval that starts at the ant's own random offset
+        AntRegion("gap", (-2.1, 9), (-1.9, 10), (0.1, 0.5), ((1.9, 2.1), 0.0)),
+        AntRegion("goal", (-0.5, 18.5), (0.5, 19.5), (0.5, 0.5), (2.1, 0.0)),
+    ],
+    "AntFall": [
+        AntRegion("start", (-0.5, -0.5), (0.5, 0.5), (0.1, 0.1)),
+        AntRegion("r1", (7.5, 2), (8.5, 3), (0.5, 0.5)),
+        AntRegion("r2", (7.5, 10.5), (8.5, 11.5), (0.5, 0.5), ((7.0, 8.0), 0.0)),  # Q18 fix, as for AntPush
+        AntRegion("r3", (7.5, 22.5), (8.5, 23.5), (0.5, 0.5), (8.0, 0.0)),
+        AntRegion("goal", (-0.5, 26.5), (0.5, 27.5), (0.5, 0.5), (8.0, 0.0)),
+    ],
+}
+ANT_EDGES = {
+    "AntMaze": [[1], [2], [3], []],
+    "AntPush": [[1, 2], [2, 3], [3], [4], []],
+    "AntFall": [[1], [2], [3], [4], []],
+}
+
+
+def ant_regions(maze: str):
+    """The maze's regions as a ``RegionSet`` over the torso xy (observation dims 0 and 1)."""
+    from avi_orch.regions import Region, RegionSet
+
+    regs = ANT_REGIONS[maze]
+    return RegionSet([Region(r.name, tuple(map(float, r.low)), tuple(map(float, r.high))) for r in regs],
+                     initial=0, goal=len(regs) - 1)
+
+
+def sample_start(maze: str, region: int, rng: np.random.Generator) -> np.ndarray:
+    """A default start sample: [x, y] (AntMaze) or [x, y, block_1, block_2] (AntPush, AntFall)."""
+    r = ANT_REGIONS[maze][region]
+    xy = r.centre + rng.uniform(-np.array(r.half), np.array(r.half))
+    if not MAZES[maze].block:
+        return xy
+    block = [rng.uniform(*b) if isinstance(b, tuple) else float(b) for b in r.block]
+    return np.concatenate([xy, block])

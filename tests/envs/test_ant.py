@@ -73,3 +73,46 @@ def test_rendering_without_gl_fails_clearly():
         assert "OpenGL" in str(exc)
     else:
         assert frame.shape == (480, 480, 3)
+
+
+def test_region_map_on_known_positions():
+    from avi_orch.envs.ant import ant_regions
+
+    regions = ant_regions("AntPush")
+    pts = np.array([[0.0, 0.0], [-9.5, 0.0], [-9.5, 9.5], [-2.0, 9.5], [0.0, 19.0], [5.0, 5.0]])
+    assert regions.locate(pts).tolist() == [0, 1, 2, 3, 4, -1]
+    maze = ant_regions("AntMaze")
+    assert maze.locate(np.array([[14.0, 2.0], [14.0, 14.0], [0.0, 16.0], [8.0, 0.0]])).tolist() == [1, 2, 3, -1]
+
+
+def test_start_samplers_and_the_q18_fix():
+    from avi_orch.envs.ant import ANT_REGIONS, sample_start
+
+    rng = np.random.default_rng(0)
+    starts = np.array([sample_start("AntPush", 3, rng) for _ in range(400)])
+    gap = ANT_REGIONS["AntPush"][3]
+    assert np.all(np.abs(starts[:, :2] - gap.centre) <= np.array(gap.half) + 1e-12)
+    assert starts[:, 2].min() >= 1.9 and starts[:, 2].max() <= 2.1 and np.all(starts[:, 3] == 0)
+    # Q18: the block offset no longer depends on the ant's own offset
+    assert abs(np.corrcoef(starts[:, 0], starts[:, 2])[0, 1]) < 0.15
+    env = AntMazeEnv("AntPush")
+    env.reset(seed=0, options={"xy": starts[0]})
+    np.testing.assert_allclose(env.data.qpos[[0, 1, 15, 16]], starts[0])
+    fall = AntMazeEnv("AntFall")
+    obs, _ = fall.reset(seed=0, options={"xy": sample_start("AntFall", 1, rng)})
+    assert obs[2] > 4.0  # the torso starts on the platforms (the reference set no height, Q18)
+
+
+def test_gym_registration_and_top_down_map(tmp_path):
+    import gymnasium as gym
+    import matplotlib.image as mpimg
+
+    import avi_orch.envs  # noqa: F401
+    from avi_orch.figures import ant_map
+
+    env = gym.make("avi_orch/AntFall-v0")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (34,)
+    counts = ant_map("AntFall", tmp_path / "fall.png")
+    assert counts == {"wall": 16, "chasm": 2, "block": 1}  # facts §6.4 structure
+    assert mpimg.imread(tmp_path / "fall.png").std() > 0.05

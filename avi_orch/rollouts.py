@@ -71,7 +71,7 @@ def option_rollouts(
             break
     if include_final:
         np.maximum(closest, -np.linalg.norm(s - target_centre, axis=1), out=closest)
-    final_region = np.where(crashed, NONE, regions.locate(s))
+    final_region = np.where(crashed, NONE, region)  # region of the final states, from the last step
     return OptionRollouts(s, steps, final_region, crashed, closest,
                           np.concatenate(visited) if keep_visited else np.empty((0, s.shape[1])))
 

@@ -27,7 +27,7 @@ import shutil
 import sqlite3
 import time
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -313,7 +313,3 @@ class Store:
 def open_store(path: str | Path = "artifacts", create: bool = False) -> Store:
     """Open an existing store (``create=True`` makes a new one)."""
     return Store(path, create=create)
-
-
-def ref_dict(ref: ArtifactRef) -> dict[str, Any]:
-    return asdict(ref)

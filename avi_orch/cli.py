@@ -57,7 +57,7 @@ def _terminate(signum: int, frame: object) -> None:
 def _execute(task_text: str, origin: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
              force: bool, job_timeout: float | None = None, checkpoint_every: int = 50, max_attempts: int = 3,
              options_from: str | None = None, algorithm: str | None = None,
-             dask_address: str | None = None) -> None:
+             dask_address: str | None = None, checkpoint_steps: int = 10_000) -> None:
     """Run a task (A-AVI or R-AVI from scratch, or a transfer from another run's options) to completion."""
     try:
         task = parse_task(task_text, origin)
@@ -66,6 +66,9 @@ def _execute(task_text: str, origin: str, store_path: str, name: str | None, wor
     if seed is not None:
         task = dataclasses.replace(task, seed=seed)
     if algorithm is not None:
+        if task.maze and algorithm == "r-avi":
+            _fail("--algorithm: the ant mazes support a-avi only (R-AVI's bounds are for the rooms); "
+                  "use --algorithm a-avi")
         task = dataclasses.replace(task, algorithm=algorithm)
     store = Store(store_path)
     store.clean_tmp()
@@ -99,6 +102,7 @@ def _execute(task_text: str, origin: str, store_path: str, name: str | None, wor
             scheduler = Scheduler(store, run, factory, clock_offset=offset,
                                   on_event=progress_printer(click.echo, sys.stdout.isatty()),
                                   job_timeout=job_timeout, checkpoint_every=checkpoint_every,
+                                  checkpoint_steps=checkpoint_steps,
                                   max_attempts=max_attempts)
             pipeline = AAVI(task, store, scheduler, click.echo)
             try:
@@ -137,6 +141,8 @@ def _execution_options(f):
     f = click.option("--job-timeout", type=float, help="Seconds after which a running job is killed and retried.")(f)
     f = click.option("--checkpoint-every", type=int, default=50, show_default=True,
                      help="ARS iterations between within-job checkpoints (0: none).")(f)
+    f = click.option("--checkpoint-steps", type=int, default=10_000, show_default=True,
+                     help="TD3 env steps between within-job checkpoints (0: none).")(f)
     f = click.option("--max-attempts", type=int, default=3, show_default=True,
                      help="Attempts per job before the run fails.")(f)
     return f
@@ -150,7 +156,7 @@ def _execution_options(f):
 @click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
 @_execution_options
 def run(task_file: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
-        force: bool, job_timeout: float | None, checkpoint_every: int, max_attempts: int,
+        force: bool, job_timeout: float | None, checkpoint_every: int, checkpoint_steps: int, max_attempts: int,
         dask_address: str | None) -> None:
     """Run TASK_FILE with A-AVI (running it again resumes)."""
     try:
@@ -158,7 +164,7 @@ def run(task_file: str, store_path: str, name: str | None, workers: int | None, 
     except TaskError as exc:
         _fail(str(exc))
     _execute(Path(task_file).read_text(), task_file, store_path, name, workers, seed, force, job_timeout,
-             checkpoint_every, max_attempts, dask_address=dask_address)
+             checkpoint_every, max_attempts, dask_address=dask_address, checkpoint_steps=checkpoint_steps)
 
 
 @main.command()
@@ -166,7 +172,7 @@ def run(task_file: str, store_path: str, name: str | None, workers: int | None, 
 @store_option
 @_execution_options
 def resume(run_name: str, store_path: str, workers: int | None, job_timeout: float | None, checkpoint_every: int,
-           max_attempts: int, dask_address: str | None) -> None:
+           checkpoint_steps: int, max_attempts: int, dask_address: str | None) -> None:
     """Resume RUN_NAME from the task stored with it."""
     try:
         store = open_store(store_path)
@@ -177,7 +183,8 @@ def resume(run_name: str, store_path: str, workers: int | None, job_timeout: flo
         _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
     origin = json.loads(info["options_from"]) if info["options_from"] else {}
     _execute(info["task"], f"{run_name}/task.toml", store_path, run_name, workers, info["seed"], False,
-             job_timeout, checkpoint_every, max_attempts, origin.get("run"), origin.get("algorithm"), dask_address)
+             job_timeout, checkpoint_every, max_attempts, origin.get("run"), origin.get("algorithm"), dask_address,
+             checkpoint_steps)
 
 
 @main.command()
@@ -191,8 +198,8 @@ def resume(run_name: str, store_path: str, workers: int | None, job_timeout: flo
 @click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
 @_execution_options
 def plan(task_file: str, options_from: str, store_path: str, name: str | None, algorithm: str, force: bool,
-         workers: int | None, job_timeout: float | None, checkpoint_every: int, max_attempts: int,
-         dask_address: str | None) -> None:
+         workers: int | None, job_timeout: float | None, checkpoint_every: int, checkpoint_steps: int,
+         max_attempts: int, dask_address: str | None) -> None:
     """Re-plan TASK_FILE with the options learned by another run."""
     try:
         load_task(task_file)
@@ -200,7 +207,7 @@ def plan(task_file: str, options_from: str, store_path: str, name: str | None, a
     except (TaskError, StoreError) as exc:
         _fail(str(exc))
     _execute(Path(task_file).read_text(), task_file, store_path, name, workers, None, force, job_timeout,
-             checkpoint_every, max_attempts, options_from, algorithm, dask_address)
+             checkpoint_every, max_attempts, options_from, algorithm, dask_address, checkpoint_steps)
 
 
 @main.command()
@@ -219,21 +226,29 @@ def status(run_name: str, store_path: str) -> None:
 @main.command()
 @store_option
 @click.option("--yes", is_flag=True, help="Really delete (the default is a dry run that only lists).")
-def gc(store_path: str, yes: bool) -> None:
+@click.option("--replays", is_flag=True,
+              help="Also remove TD3 replay buffers superseded by a newer round of the same run and edge "
+                   "(their jobs stay done; only re-running an earlier round would need them).")
+def gc(store_path: str, yes: bool, replays: bool) -> None:
     """Remove artifacts that no run references (a dry run unless --yes)."""
     try:
         store = open_store(store_path)
     except StoreError as exc:
         _fail(str(exc))
     orphans = store.unreferenced()
-    for row in orphans.itertuples():
+    stale = store.stale_replays() if replays else orphans.iloc[:0]
+    for row in [*orphans.itertuples(), *stale.itertuples()]:
         click.echo(f"{row.kind:12} {row.key}  {row.bytes:>10,} B  {row.path}")
-    total = int(orphans["bytes"].sum()) if len(orphans) else 0
+    total = int(orphans["bytes"].sum() + stale["bytes"].sum())
+    what = f"{len(orphans)} unreferenced artifacts"
+    if replays:
+        what += f" and {len(stale)} superseded replay buffers"
     if yes:
         store.delete(orphans["key"].tolist())
-        click.echo(f"removed {len(orphans)} unreferenced artifacts ({total:,} bytes)")
+        store.prune(stale["key"].tolist())
+        click.echo(f"removed {what} ({total:,} bytes)")
     else:
-        click.echo(f"{len(orphans)} unreferenced artifacts ({total:,} bytes); run with --yes to remove them")
+        click.echo(f"{what} ({total:,} bytes); run with --yes to remove them")
 
 
 @main.command()

@@ -98,6 +98,17 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
         raise ValueError(f"run {run!r} has no round {iteration}; rounds are 1..{int(plans.iteration.max())}")
     adp = store.table("adp", run=run)
     adp = adp[adp.iteration == iteration]
+    if task.maze:  # an ant maze: the top-down map with the plan and D's torso positions (no trajectories)
+        dist = refs[(refs.stage == "collect") & (refs["round"] == iteration)]
+        d = store.read(dist.key.iloc[0]) if len(dist) else None
+        on_plan = plan[plan.on_plan & (plan.target != "")]
+        plan_edges = []
+        for region, target in zip(on_plan.region, on_plan.target, strict=True):
+            row = adp[(adp.source == region) & (adp.target == target) & (adp.successor == target)]
+            plan_edges.append((region, target, f"P̂ {row.probability.sum():.2f}"))
+        ant_map(task.maze, out, plan_edges, None if d is None else d[["s0", "s1"]].to_numpy())
+        return {"iteration": iteration, "plan_edges": plan_edges, "distribution_points": 0 if d is None else len(d),
+                "trajectories": 0}
     # the options the run used in that round (a transfer run reuses round-0 "option" refs)
     problem = Problem(task.problem())
     names = problem.regions.names
@@ -187,8 +198,12 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
             "trajectories": drawn}
 
 
-def ant_map(maze: str, out: str | Path) -> dict[str, Any]:
-    """A top-down map of an ant maze and its regions, drawn from the layout (needs no OpenGL)."""
+def ant_map(maze: str, out: str | Path, plan_edges: list[tuple[str, str, str]] | None = None,
+            points: np.ndarray | None = None) -> dict[str, Any]:
+    """A top-down map of an ant maze and its regions, drawn from the layout (needs no OpenGL).
+
+    ``plan_edges`` (source, target, label) are drawn in orange; ``points`` are torso xy of D.
+    """
     from avi_orch.envs.ant import ANT_EDGES, ANT_REGIONS, MAZES, SCALING, cell_centres
 
     spec = MAZES[maze]
@@ -210,6 +225,16 @@ def ant_map(maze: str, out: str | Path) -> dict[str, Any]:
         for t in targets:
             ax.add_patch(FancyArrowPatch(regions[q].centre, regions[t].centre, arrowstyle="-|>", mutation_scale=10,
                                          color="0.5", lw=0.8, shrinkA=4, shrinkB=4))
+    by_name = {r.name: r for r in regions}
+    for source, target, label in plan_edges or []:
+        a, b = by_name[source].centre, by_name[target].centre
+        ax.add_patch(FancyArrowPatch(a, b, arrowstyle="-|>", mutation_scale=14, color="tab:orange", lw=2.5,
+                                     shrinkA=4, shrinkB=4))
+        ax.text(*(a + b) / 2, label, fontsize=7, color="tab:orange", ha="center",
+                bbox={"facecolor": "white", "alpha": 0.8, "pad": 0.5, "lw": 0})
+    if points is not None and len(points):
+        ax.scatter(points[:, 0], points[:, 1], s=2, color="tab:purple", alpha=0.5, label=f"D ({len(points)})")
+        ax.legend(loc="upper right", fontsize=7)
     xs = [c[0] for c in cell_centres(spec).values()]
     ys = [c[1] for c in cell_centres(spec).values()]
     ax.set_xlim(min(xs) - half, max(xs) + half)

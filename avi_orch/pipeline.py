@@ -19,7 +19,7 @@ from typing import Any
 import pandas as pd
 
 from avi_orch.scheduler import Outcome, Scheduler
-from avi_orch.stages import JobSpec, option_name
+from avi_orch.stages import JobSpec, companion_key, option_name
 from avi_orch.store import Store, StoreError, artifact_key
 from avi_orch.task import Task
 
@@ -96,6 +96,13 @@ class AAVI:
             raise StoreError(f"input artifact {key} is not in the catalog")
         return ref
 
+    def _train_inputs(self, previous: str | None, distribution: str | None) -> dict[str, Any]:
+        """The edge's previous learner (and, for TD3, its replay buffer, a companion artifact) and D."""
+        inputs: dict[str, Any] = {"policy": previous, "distribution": distribution}
+        if self.task.maze:
+            inputs["replay"] = companion_key(previous, "replay") if previous else None
+        return inputs
+
     def _estimate_and_plan(self, policies: list[str], distribution: str | None, i: int) -> tuple[JobSpec, int]:
         """Stages 2-3 of a round: A-AVI's expected ADP and value iteration, or R-AVI's bounds and robust plan."""
         avi, ravi = self.task.avi, self.task.ravi
@@ -132,8 +139,7 @@ class AAVI:
             train = [
                 self._spec("train", {"source": q, "target": t, "learner": learner, "round": i,
                                      "start_sampling": avi.start_sampling},
-                           {"policy": current[o], "distribution": distribution},
-                           option_name(self.names, q, t), i)
+                           self._train_inputs(current[o], distribution), option_name(self.names, q, t), i)
                 for o, (q, j, t) in enumerate(self.options)
             ]
             outcomes = self.scheduler.run_batch(train)
@@ -165,9 +171,22 @@ class AAVI:
 def progress_printer(echo: Echo, tty: bool) -> Callable[[str, Outcome, int, int], None]:
     """Live job progress: one overwritten line on a terminal, a line per finished training job otherwise."""
 
+    shown: dict[str, int] = {}  # job key -> tenths of its steps already reported (non-terminal output)
+
     def on_event(what: str, outcome: Outcome, done: int, total: int) -> None:
         spec = outcome.spec
         if spec.kind != "train":
+            return
+        if what == "progress":  # a running TD3 job: steps done/total and its recent training success
+            p = outcome.meta
+            text = (f"  round {spec.round} train {done}/{total} {spec.edge}: {p['steps']:,}/{p['total']:,} steps, "
+                    f"{p['episodes']} episodes, recent success {p['recent_success']:.2f}")
+            tenth = 10 * p["steps"] // max(p["total"], 1)
+            if tty:
+                print("\r" + text.ljust(78), end="", flush=True)
+            elif tenth > shown.get(spec.key, 0):
+                shown[spec.key] = tenth
+                echo(text)
             return
         text = f"  round {spec.round} train {done}/{total} {what:6} {spec.edge}"
         if tty:
@@ -218,7 +237,15 @@ def run_status(store: Store, run: str) -> str:
         f"attempts: {len(jobs)} executions, {int((jobs.status == 'interrupted').sum())} interrupted",
     ]
     for job in running:
-        lines.append(f"  running: {job['kind']} {job['edge']} round {job['round']} attempt {job['attempt']}")
+        line = f"  running: {job['kind']} {job['edge']} round {job['round']} attempt {job['attempt']}"
+        progress = store.root / "progress" / f"{job['key']}.json"
+        if progress.exists():  # a TD3 job reports its steps and recent success while it runs
+            try:
+                p = json.loads(progress.read_text())
+                line += f": {p['steps']:,}/{p['total']:,} steps, recent success {p['recent_success']:.2f}"
+            except (OSError, ValueError, KeyError):
+                pass
+        lines.append(line)
     if len(failed):
         last = failed.iloc[-1]
         err = str(last.error).strip().splitlines()[-1] if str(last.error).strip() else ""

@@ -1,17 +1,20 @@
-"""Batched rollouts in the rooms environments (facts §1.8): the learners' hot path.
+"""Batched rollouts in the rooms (facts §1.8) and the ant mazes (§6): the learners' hot path.
 
 ``option_rollouts`` runs B episodes of one option (or of B perturbed copies of
 it) in the option-training / estimation environment of an edge, all advancing
 one step together. ``task_rollouts`` runs the hierarchical policy in the final
-task environment.
+task environment. ``ant_option_rollouts`` and ``ant_task_rollouts`` do the same
+for the ant, with TD3 actors as the options.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from avi_orch.envs.ant import AntBatch
 from avi_orch.envs.rooms import RoomsGeometry
 from avi_orch.learners.policy import MLPPolicy, stack_forward
 from avi_orch.regions import NONE, RegionSet
@@ -133,3 +136,65 @@ def task_rollouts(
         if not alive.any():
             break
     return TaskRollouts(reached, steps, crashed, np.stack(path) if path is not None else None)
+
+
+# ----------------------------------------------------------------------------- the ant mazes (facts §6)
+Actor = Callable[[np.ndarray], np.ndarray]  # observations (B, obs_dim) -> actions (B, 8)
+
+
+def ant_option_rollouts(batch: AntBatch, regions: RegionSet, source: int, actor: Actor, starts: np.ndarray,
+                        max_steps: int, rng: np.random.Generator) -> OptionRollouts:
+    """B episodes of one ant option in its edge's environment, stepped together (facts §6.1).
+
+    An episode ends on entering any region other than ``source`` or after
+    ``max_steps + 1`` steps; only the live episodes are simulated.
+    """
+    state = batch.reset(starts, rng)
+    b = len(state)
+    alive = np.ones(b, dtype=bool)
+    steps = np.zeros(b, dtype=np.int64)
+    region = regions.locate(batch.xy(state))
+    for t in range(1, max_steps + 2):
+        live = np.flatnonzero(alive)
+        state[live] = batch.step(state[live], actor(batch.obs(state[live], t - 1)))
+        steps[live] = t
+        region[live] = regions.locate(batch.xy(state[live]))
+        alive[live] = (region[live] == source) | (region[live] == NONE)
+        if not alive.any():
+            break
+    obs = batch.obs(state, steps)
+    return OptionRollouts(obs, steps, region, np.zeros(b, dtype=bool), np.full(b, -np.inf), np.empty((0, obs.shape[1])))
+
+
+def ant_task_rollouts(batch: AntBatch, regions: RegionSet, actors: list[Actor], choice: np.ndarray,
+                      starts: np.ndarray, horizon: int, rng: np.random.Generator) -> TaskRollouts:
+    """The hierarchical policy in the final ant task: ≤ horizon + 1 steps, success = entering the goal.
+
+    As for the rooms (facts §4.5), the agent switches to the chosen option inside a region and
+    keeps its current option in between.
+    """
+    state = batch.reset(starts, rng)
+    b = len(state)
+    current = np.full(b, -1)
+    alive = np.ones(b, dtype=bool)
+    reached = np.zeros(b, dtype=bool)
+    steps = np.zeros(b, dtype=np.int64)
+    region = regions.locate(batch.xy(state))
+    for t in range(1, horizon + 2):
+        chosen = np.where(region >= 0, choice[np.maximum(region, 0)], -1)
+        current = np.where(chosen >= 0, chosen, current)
+        live = np.flatnonzero(alive & (current >= 0))
+        obs = batch.obs(state[live], t - 1)
+        actions = np.zeros((len(live), 8))
+        for p in np.unique(current[live]):
+            mask = current[live] == p
+            actions[mask] = actors[p](obs[mask])
+        state[live] = batch.step(state[live], actions)
+        steps[alive] = t
+        new_region = regions.locate(batch.xy(state))
+        reached |= alive & (new_region == regions.goal) & (region != regions.goal)
+        alive &= ~reached
+        region = new_region
+        if not alive.any():
+            break
+    return TaskRollouts(reached, steps, np.zeros(b, dtype=bool))

@@ -18,14 +18,14 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
 from avi_orch.stages import JobResult, JobSpec, execute
-from avi_orch.store import Store
+from avi_orch.store import PRUNED, ArtifactRef, Store, StoreError
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
                "VECLIB_MAXIMUM_THREADS")
@@ -118,6 +118,11 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+def _input_refs(spec: JobSpec) -> list[ArtifactRef]:
+    return [ref for value in spec.inputs.values() for ref in (value if isinstance(value, list) else [value])
+            if ref is not None]
+
+
 class JobFailed(RuntimeError):
     def __init__(self, spec: JobSpec, error: str) -> None:
         last = error.strip().splitlines()[-1] if error.strip() else "unknown error"
@@ -142,7 +147,8 @@ class Scheduler:
 
     def __init__(self, store: Store, run: str, executor_factory: Callable[[], Executor], max_attempts: int = 3,
                  clock_offset: float = 0.0, on_event: Callable[[str, Outcome, int, int], None] | None = None,
-                 job_timeout: float | None = None, checkpoint_every: int = 50, owns_executor: bool = True) -> None:
+                 job_timeout: float | None = None, checkpoint_every: int = 50, owns_executor: bool = True,
+                 checkpoint_steps: int = 10_000) -> None:
         self.store, self.run = store, run
         self.executor_factory = executor_factory
         self.executor: Executor | None = None
@@ -151,6 +157,8 @@ class Scheduler:
         self.on_event = on_event
         self.job_timeout = job_timeout
         self.checkpoint_every = checkpoint_every
+        self.checkpoint_steps = checkpoint_steps
+        self._progress: dict[str, str] = {}  # key -> last progress record seen
         self.state_file = store.root / "runs" / run / "running.json"
         self.owns_executor = owns_executor  # False when runs of a sweep share one pool
 
@@ -184,14 +192,26 @@ class Scheduler:
 
     def _commit(self, spec: JobSpec, result: JobResult) -> None:
         assert result.ref is not None
-        parents = []
-        for value in spec.inputs.values():
-            for ref in value if isinstance(value, list) else [value]:
-                if ref is not None:
-                    parents.append(ref.key)
+        parents = [ref.key for ref in _input_refs(spec)]
+        for ref in result.companions:  # committed first: a committed job implies its companions
+            self.store.commit(ref, parents, spec.config | {"stage": spec.kind, "companion_of": spec.key}, {})
+            self.store.add_ref(self.run, ref.key, ref.kind, spec.edge, spec.round, self.wall())
         self.store.commit(result.ref, parents, spec.config | {"stage": spec.kind}, result.meta)
         self._record(spec, result, "done")
         self.store.add_ref(self.run, spec.key, spec.kind, spec.edge, spec.round, self.wall())
+
+    def _cached(self, spec: JobSpec) -> dict[str, Any] | None:
+        """The job's metadata when its output and every companion exist and check out (else None)."""
+        if self.store.verified(spec.key) is None:
+            return None
+        meta = self.store.meta(spec.key)
+        companions = meta.get("companions", {})
+        if any(self.store.verified(k) is None and not self.store.pruned(k) for k in companions.values()):
+            return None
+        self.store.add_ref(self.run, spec.key, spec.kind, spec.edge, spec.round, self.wall())
+        for kind, key in companions.items():
+            self.store.add_ref(self.run, key, kind, spec.edge, spec.round, self.wall())
+        return meta
 
     def _write_state(self, futures: dict[Future, JobSpec], started: dict[str, float]) -> None:
         state = [{"key": sp.key, "kind": sp.kind, "edge": sp.edge, "round": sp.round, "attempt": sp.attempt,
@@ -205,12 +225,16 @@ class Scheduler:
         outcomes: dict[str, Outcome] = {}
         pending: list[JobSpec] = []
         for spec in specs:
-            if self.store.verified(spec.key) is not None:
-                self.store.add_ref(self.run, spec.key, spec.kind, spec.edge, spec.round, self.wall())
-                outcomes[spec.key] = Outcome(spec, True, self.store.meta(spec.key))
+            if (meta := self._cached(spec)) is not None:
+                outcomes[spec.key] = Outcome(spec, True, meta)
                 self._event("cached", outcomes[spec.key], len(outcomes), len(specs))
             else:
-                spec.checkpoint_every = self.checkpoint_every
+                for ref in _input_refs(spec):
+                    if ref.format == PRUNED:
+                        raise StoreError(f"job {spec.kind} {spec.edge} (round {spec.round}) needs {ref.kind} "
+                                         f"{ref.key}, which 'avi-orch gc --replays' removed; start a new run "
+                                         "(--name) to train from scratch")
+                spec.checkpoint_every, spec.checkpoint_steps = self.checkpoint_every, self.checkpoint_steps
                 pending.append(spec)
         futures: dict[Future, JobSpec] = {}
         started: dict[str, float] = {}
@@ -219,11 +243,12 @@ class Scheduler:
                 self._submit(spec, futures)
             while futures:
                 self._write_state(futures, started)
-                done, _ = wait(futures, timeout=1.0 if self.job_timeout else None, return_when=FIRST_COMPLETED)
+                done, _ = wait(futures, timeout=1.0, return_when=FIRST_COMPLETED)
                 now = time.time()
                 for fut, spec in futures.items():
                     if spec.key not in started and fut.running():
                         started[spec.key] = now
+                self._poll_progress(futures.values(), len(outcomes), len(specs))
                 if not done and self.job_timeout:
                     late = [sp for f, sp in futures.items() if now - started.get(sp.key, now) > self.job_timeout]
                     if late:
@@ -255,6 +280,22 @@ class Scheduler:
                 self._record(spec, None, "interrupted", "interrupted by the user", started.get(spec.key))
             raise
         return [outcomes[s.key] for s in specs]
+
+    def _poll_progress(self, running: Iterable[JobSpec], done: int, total: int) -> None:
+        """Report what running jobs wrote to ``progress/<key>.json`` (steps done, recent success)."""
+        for spec in running:
+            path = self.store.root / "progress" / f"{spec.key}.json"
+            try:
+                text = path.read_text()
+            except OSError:
+                continue
+            if text != self._progress.get(spec.key):
+                self._progress[spec.key] = text
+                try:
+                    record = json.loads(text)
+                except ValueError:
+                    continue
+                self._event("progress", Outcome(spec, False, record), done, total)
 
     def _submit(self, spec: JobSpec, futures: dict[Future, JobSpec]) -> None:
         futures[self._executor().submit(execute, spec)] = spec

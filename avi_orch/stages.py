@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from avi_orch import ant_stages
 from avi_orch.envs.layouts import Layout
 from avi_orch.envs.rooms import RoomsGeometry
 from avi_orch.learners.ars import ARSConfig, ARSProgress, RunningStats, train_ars
@@ -35,8 +36,8 @@ from avi_orch.ravi import (
     robust_value_iteration,
 )
 from avi_orch.regions import NONE, RegionSet
-from avi_orch.rollouts import option_rollouts, task_rollouts
-from avi_orch.store import ArtifactRef, read_payload, write_payload
+from avi_orch.rollouts import TaskRollouts, option_rollouts, task_rollouts
+from avi_orch.store import ArtifactRef, artifact_key, read_payload, write_payload
 
 ACTION_SCALE = np.array([1.0, np.pi / 2])
 
@@ -52,6 +53,7 @@ class JobSpec:
     round: int = 0
     attempt: int = 1
     checkpoint_every: int = 0  # ARS iterations between within-job checkpoints (0: none); not part of the key
+    checkpoint_steps: int = 0  # TD3 env steps between within-job checkpoints (0: none); not part of the key
 
     @property
     def seed(self) -> np.random.SeedSequence:
@@ -68,6 +70,12 @@ class JobResult:
     start: float
     end: float
     error: str = ""
+    companions: list[ArtifactRef] = field(default_factory=list)  # extra payloads (e.g. a replay buffer)
+
+
+def companion_key(key: str, kind: str) -> str:
+    """The key of a job's companion payload of ``kind``, known before the job runs."""
+    return artifact_key(kind, {}, {"of": key})
 
 
 class Problem:
@@ -85,13 +93,23 @@ class Problem:
         self.options = [(q, j, t) for q, out in enumerate(self.edges) for j, t in enumerate(out)]
 
 
+    def default_starts(self, region: int, n: int, rng: np.random.Generator, mode: str = "centre") -> np.ndarray:
+        return self.regions.sample(region, n, rng, mode)
+
+
 @lru_cache(maxsize=8)
-def _problem(blob: str) -> Problem:
-    return Problem(json.loads(blob))
+def _problem(blob: str) -> Problem | ant_stages.AntProblem:
+    spec = json.loads(blob)
+    return ant_stages.AntProblem(spec) if spec.get("env") == "ant" else Problem(spec)
 
 
-def problem_of(config: dict[str, Any]) -> Problem:
+def problem_of(config: dict[str, Any]) -> Any:
+    """The job's ``Problem`` (rooms) or ``AntProblem``, cached per process."""
     return _problem(json.dumps(config["problem"], sort_keys=True))
+
+
+def is_ant(spec: JobSpec) -> bool:
+    return spec.config["problem"].get("env") == "ant"
 
 
 def option_name(names: list[str], q: int, t: int) -> str:
@@ -101,13 +119,14 @@ def option_name(names: list[str], q: int, t: int) -> str:
 class StartStates:
     """Sampling start states from D_q (facts §4.1): uniform over stored states, else the region's sampler."""
 
-    def __init__(self, problem: Problem, distribution: pd.DataFrame | None, mode: str) -> None:
+    def __init__(self, problem: Any, distribution: pd.DataFrame | None, mode: str) -> None:
         self.problem, self.mode = problem, mode
         self.states: dict[int, np.ndarray] = {}
         if distribution is not None and len(distribution):
             index = {n: i for i, n in enumerate(problem.regions.names)}
+            columns = state_columns(distribution)
             for name, group in distribution.groupby("region", sort=False):
-                self.states[index[name]] = group[["s0", "s1"]].to_numpy()
+                self.states[index[name]] = group[columns].to_numpy()
 
     def sampler(self, region: int):
         stored = self.states.get(region)
@@ -115,13 +134,39 @@ class StartStates:
         def sample(n: int, rng: np.random.Generator) -> np.ndarray:
             if stored is not None and len(stored):
                 return stored[rng.integers(len(stored), size=n)]
-            return self.problem.regions.sample(region, n, rng, self.mode)
+            if isinstance(self.problem, Problem):
+                return self.problem.regions.sample(region, n, rng, self.mode)
+            return self.problem.default_starts(region, n, rng)
 
         return sample
 
 
+def state_columns(distribution: pd.DataFrame) -> list[str]:
+    """The state columns s0, s1, ... of a distribution table (2 for the rooms, an observation for the ant)."""
+    return [c for c in distribution.columns if c[0] == "s" and c[1:].isdigit()]
+
+
+def distribution_frame(old: pd.DataFrame | None, new: dict[int, np.ndarray], names: list[str], round_: int,
+                       dim: int) -> pd.DataFrame:
+    """D_{i+1} = D_i ∪ new_i as a table: region, s0..s{dim-1}, added (the round a state came in)."""
+    columns = [f"s{k}" for k in range(dim)]
+    rows = [pd.DataFrame({"region": names[q], **dict(zip(columns, s.T, strict=True)), "added": round_})
+            for q, s in new.items() if len(s)]
+    parts = ([old] if old is not None else []) + rows
+    if parts:
+        return pd.concat(parts, ignore_index=True)
+    return pd.DataFrame({"region": pd.Series(dtype=str), **{c: pd.Series(dtype=float) for c in columns},
+                         "added": pd.Series(dtype=np.int64)})
+
+
 def checkpoint_path(spec: JobSpec) -> Path:
     return Path(spec.root) / "checkpoints" / f"{spec.key}.pt"
+
+
+def checkpoint_files(spec: JobSpec) -> list[Path]:
+    """Everything a job leaves behind while it runs (removed once its output is written)."""
+    pt = checkpoint_path(spec)
+    return [pt, pt.with_suffix(".replay.npz"), ant_stages.progress_path(spec)]
 
 
 def save_checkpoint(spec: JobSpec, policy: MLPPolicy, progress: ARSProgress, rng: np.random.Generator) -> None:
@@ -169,7 +214,9 @@ def _policies(spec: JobSpec) -> list[MLPPolicy]:
 # ----------------------------------------------------------------------------- stages
 
 def train(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
-    """Continue ARS training of one edge's option from D_source (facts §4.2 step 2)."""
+    """Continue ARS training of one edge's option from D_source (facts §4.2 step 2); TD3 for the ant."""
+    if is_ant(spec):
+        return ant_stages.train(spec)
     cfg = spec.config
     problem = problem_of(cfg)
     rng = np.random.default_rng(spec.seed)
@@ -199,6 +246,8 @@ def estimate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     cfg = spec.config
     if cfg.get("method") == "bounds":
         return estimate_bounds(spec)
+    if is_ant(spec):
+        return ant_stages.estimate(spec)
     problem = problem_of(cfg)
     rng = np.random.default_rng(spec.seed)
     policies = _policies(spec)
@@ -312,6 +361,8 @@ def plan(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
 
 def collect(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """Walk the plan and add the states where options arrive to D (facts §4.6, steps 4-5)."""
+    if is_ant(spec):
+        return ant_stages.collect(spec)
     cfg = spec.config
     problem = problem_of(cfg)
     rng = np.random.default_rng(spec.seed)
@@ -338,38 +389,44 @@ def collect(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
         new[target] = np.concatenate([new.get(target, np.empty((0, 2))), arrived])
         visited.add(cur)
         cur = target
-    rows = [pd.DataFrame({"region": names[q], "s0": s[:, 0], "s1": s[:, 1], "added": spec.round})
-            for q, s in new.items() if len(s)]
-    parts = ([old] if old is not None else []) + rows  # D_{i+1} = D_i ∪ new_i
-    df = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(
-        {"region": pd.Series(dtype=str), "s0": pd.Series(dtype=float), "s1": pd.Series(dtype=float),
-         "added": pd.Series(dtype=np.int64)})
+    df = distribution_frame(old, new, names, spec.round, 2)
     return df, {"samples": samples, "added": int(sum(len(s) for s in new.values()))}
 
 
 def evaluate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """Run the hierarchical policy on the real task with its own seeded episodes (not counted)."""
+    if is_ant(spec):
+        return ant_stages.evaluate(spec)
     cfg = spec.config
     problem = problem_of(cfg)
     rng = np.random.default_rng(spec.seed)
     policies = _policies(spec)
     plan_df = _load(spec.root, spec.inputs["plan"])
-    option_index = {(q, j): o for o, (q, j, _) in enumerate(problem.options)}
-    choice = np.array([option_index.get((q, int(j)), -1) for q, j in enumerate(plan_df["option"])])
     starts = problem.regions.sample_centre(problem.regions.initial, cfg["episodes"], rng)
-    ro = task_rollouts(problem.geometry, problem.regions, policies, choice, starts, problem.horizon)
+    ro = task_rollouts(problem.geometry, problem.regions, policies, option_choice(problem, plan_df), starts,
+                       problem.horizon)
+    return evaluation_frame(spec, problem, plan_df, ro), {"samples": 0}
+
+
+def option_choice(problem: Any, plan_df: pd.DataFrame) -> np.ndarray:
+    """Index into the option list of the option the plan chooses in each region (-1: none)."""
+    option_index = {(q, j): o for o, (q, j, _) in enumerate(problem.options)}
+    return np.array([option_index.get((q, int(j)), -1) for q, j in enumerate(plan_df["option"])])
+
+
+def evaluation_frame(spec: JobSpec, problem: Any, plan_df: pd.DataFrame, ro: TaskRollouts) -> pd.DataFrame:
+    """The evaluations row of a round from the final-task episodes ``ro``."""
     path = plan_path(plan_df["option"].to_numpy(), problem.edges, problem.regions.initial)
-    df = pd.DataFrame([{
+    return pd.DataFrame([{
         "iteration": spec.round,
-        "samples": int(cfg["samples"]),
+        "samples": int(spec.config["samples"]),
         "success_rate": float(ro.reached.mean()),
         "discounted_return": float(ro.discounted_return(problem.gamma).mean()),
         "crash_rate": float(ro.crashed.mean()),
-        "episodes": int(cfg["episodes"]),
+        "episodes": int(spec.config["episodes"]),
         "plan": " -> ".join(problem.regions.names[q] for q in path),
         "estimated_value": float(plan_df["value"].iloc[problem.regions.initial]),
     }])
-    return df, {"samples": 0}
 
 
 STAGES = {"train": train, "estimate": estimate, "plan": plan, "collect": collect, "evaluate": evaluate}
@@ -381,9 +438,14 @@ def execute(spec: JobSpec) -> JobResult:
     """Worker entry point: run one job and write its payload; errors come back as text."""
     start = time.time()
     try:
-        payload, meta = STAGES[spec.kind](spec)
+        payload, meta, *extra = STAGES[spec.kind](spec)
+        companions = [write_payload(spec.root, kind, companion_key(spec.key, kind), part)
+                      for kind, part in (extra[0] if extra else {}).items()]
+        if companions:
+            meta["companions"] = {ref.kind: ref.key for ref in companions}
         ref = write_payload(spec.root, OUTPUT_KIND[spec.kind], spec.key, payload)
-        checkpoint_path(spec).unlink(missing_ok=True)
-        return JobResult(spec.key, ref, meta, os.getpid(), start, time.time())
+        for path in checkpoint_files(spec):
+            path.unlink(missing_ok=True)
+        return JobResult(spec.key, ref, meta, os.getpid(), start, time.time(), companions=companions)
     except Exception:
         return JobResult(spec.key, None, {}, os.getpid(), start, time.time(), traceback.format_exc())

@@ -3,7 +3,7 @@
 Layout under the store root (default ``artifacts/``)::
 
     catalog.sqlite              artifacts, runs, refs (which run used which artifact)
-    objects/<kind>/<k[:2]>/<k>.parquet|.pt
+    objects/<kind>/<k[:2]>/<k>.parquet|.pt|.npz
     runs/<run>/task.toml        the task the run was started with
     runs/<run>/jobs/*.parquet   the job log, one file per execution attempt
     tmp/                        half-written files (cleaned on open)
@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -38,7 +39,14 @@ import torch
 
 from avi_orch import __version__
 
-FORMATS = {"parquet": ".parquet", "torch": ".pt"}
+FORMATS = {"parquet": ".parquet", "torch": ".pt", "npz": ".npz"}
+
+
+PRUNED = "pruned"  # the format of a catalog row whose payload ``gc --replays`` removed
+
+
+class Arrays(dict):
+    """A payload of plain numpy arrays, stored as npz (read back with ``allow_pickle=False``)."""
 
 
 class StoreError(RuntimeError):
@@ -81,9 +89,12 @@ def object_path(kind: str, key: str, fmt: str) -> str:
 
 
 def write_payload(root: str | Path, kind: str, key: str, payload: pd.DataFrame | dict[str, Any]) -> ArtifactRef:
-    """Write a payload atomically (temporary file, fsync, rename). Safe to call from workers."""
+    """Write a payload atomically (temporary file, fsync, rename). Safe to call from workers.
+
+    A DataFrame becomes Parquet, ``Arrays`` npz, any other dict a torch file.
+    """
     root = Path(root)
-    fmt = "parquet" if isinstance(payload, pd.DataFrame) else "torch"
+    fmt = "parquet" if isinstance(payload, pd.DataFrame) else "npz" if isinstance(payload, Arrays) else "torch"
     rel = object_path(kind, key, fmt)
     final = root / rel
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -92,6 +103,8 @@ def write_payload(root: str | Path, kind: str, key: str, payload: pd.DataFrame |
     with open(tmp, "wb") as f:
         if fmt == "parquet":
             pq.write_table(pa.Table.from_pandas(payload, preserve_index=False), f)
+        elif fmt == "npz":
+            np.savez(f, **payload)
         else:
             torch.save(payload, f)
         f.flush()
@@ -111,6 +124,9 @@ def read_payload(root: str | Path, ref: ArtifactRef) -> pd.DataFrame | dict[str,
         raise ChecksumError(f"artifact {ref.kind}/{ref.key} fails its checksum ({ref.path})")
     if ref.format == "parquet":
         return pq.read_table(io.BytesIO(data)).to_pandas()
+    if ref.format == "npz":
+        with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
+            return Arrays(arrays)
     return torch.load(io.BytesIO(data), weights_only=True)
 
 
@@ -190,7 +206,7 @@ class Store:
     def verified(self, key: str) -> ArtifactRef | None:
         """The artifact if it exists and checks out; a damaged one is quarantined and forgotten."""
         ref = self.ref(key)
-        if ref is None:
+        if ref is None or ref.format == PRUNED:
             return None
         path = self.root / ref.path
         if path.exists() and path.stat().st_size == ref.bytes and _sha256(path) == ref.sha256:
@@ -260,6 +276,31 @@ class Store:
         """Artifacts that no run's refs point at (candidates for ``gc``)."""
         return pd.read_sql_query("SELECT key, kind, path, bytes FROM artifacts WHERE key NOT IN "
                                  "(SELECT DISTINCT key FROM refs) ORDER BY kind, key", self._db)
+
+    def stale_replays(self) -> pd.DataFrame:
+        """Replay buffers that every run referencing them has a newer round of (for ``gc --replays``).
+
+        Only the newest buffer of each run's edge is needed to go on training; older ones only
+        let an earlier round be re-run.
+        """
+        return pd.read_sql_query(
+            "SELECT key, kind, path, bytes FROM artifacts a WHERE kind = 'replay' AND format != ? AND NOT EXISTS ("
+            " SELECT 1 FROM refs r WHERE r.key = a.key AND NOT EXISTS ("
+            "  SELECT 1 FROM refs n WHERE n.run = r.run AND n.stage = 'replay' AND n.edge = r.edge"
+            "  AND n.round > r.round))"
+            " AND EXISTS (SELECT 1 FROM refs r WHERE r.key = a.key) ORDER BY key", self._db, params=(PRUNED,))
+
+    def prune(self, keys: Iterable[str]) -> None:
+        """Remove payloads but keep their catalog rows, marked pruned: the jobs that made them stay done."""
+        for key in keys:
+            ref = self.ref(key)
+            if ref is not None and ref.format != PRUNED:
+                (self.root / ref.path).unlink(missing_ok=True)
+                self._db.execute("UPDATE artifacts SET format=?, bytes=0 WHERE key=?", (PRUNED, key))
+
+    def pruned(self, key: str) -> bool:
+        ref = self.ref(key)
+        return ref is not None and ref.format == PRUNED
 
     def delete(self, keys: Iterable[str]) -> None:
         for key in keys:

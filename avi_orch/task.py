@@ -14,8 +14,10 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from avi_orch.envs.ant import ANT_EDGES, MAZES, ant_regions
 from avi_orch.envs.layouts import Layout, LayoutError, builtin_layout
 from avi_orch.learners.ars import ARSConfig
+from avi_orch.learners.td3 import TD3Config
 from avi_orch.regions import (
     Edges,
     RegionError,
@@ -70,7 +72,7 @@ class Task:
     name: str
     seed: int
     algorithm: str
-    layout: Layout
+    layout: Layout | None  # None for the ant mazes
     regions: RegionSet
     edges: Edges
     region_spec: dict[str, Any]
@@ -78,11 +80,12 @@ class Task:
     horizon: int = 250
     option_horizon: int = 20
     gamma: float = 0.99
-    learner: ARSConfig = field(default_factory=ARSConfig)
+    learner: ARSConfig | TD3Config = field(default_factory=ARSConfig)
     avi: AVIConfig = field(default_factory=AVIConfig)
     ravi: RAVIConfig = field(default_factory=RAVIConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     source_text: str = ""
+    maze: str = ""  # AntMaze | AntPush | AntFall for env.kind = "ant"
 
     @property
     def initial(self) -> int:
@@ -94,6 +97,10 @@ class Task:
 
     def problem(self) -> dict[str, Any]:
         """What the environments of every job depend on (part of every job's config)."""
+        if self.maze:
+            return {"env": "ant", "maze": self.maze, "regions": self.regions.to_list(), "initial": self.initial,
+                    "goal": self.goal, "edges": self.edges, "gamma": self.gamma, "horizon": self.horizon,
+                    "option_horizon": self.option_horizon}
         return {
             "layout": self.layout.to_dict() | {"name": None},
             "regions": self.regions.to_list(),
@@ -189,7 +196,7 @@ def _regions(spec: dict[str, Any], layout: Layout) -> RegionSet:
     return RegionSet(rs.regions, initial=initial, goal=goal, centre_side=float(spec.get("centre_side", 1.0)))
 
 
-def _edges(spec: dict[str, Any], region_kind: str, layout: Layout, regions: RegionSet) -> Edges:
+def _edges(spec: dict[str, Any], region_kind: str, layout: Layout | None, regions: RegionSet) -> Edges:
     kind = spec.get("kind", "k-nearest" if region_kind in ("random", "explicit") else "derived")
     if kind == "derived":
         _take(spec, "edges.", {"kind"})
@@ -241,20 +248,17 @@ def parse_task(text: str, origin: str = "<task>") -> Task:
         raise TaskError(f"algorithm: unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
 
     env = raw.get("env", {})
+    if env.get("kind", "rooms") == "ant":
+        return _parse_ant_task(raw, text, name, seed, algorithm)
     _take(env, "env.", {"kind", "layout", "horizon", "gamma", "option_horizon"})
     if env.get("kind", "rooms") != "rooms":
-        raise TaskError(f"env.kind: {env.get('kind')!r} is not supported; use \"rooms\"")
+        raise TaskError(f"env.kind: {env.get('kind')!r} is not supported; use \"rooms\" or \"ant\"")
     try:
         lay = env.get("layout", "nine-rooms")
         layout = builtin_layout(lay) if isinstance(lay, str) else Layout.from_dict(lay)
     except LayoutError as exc:
         raise TaskError(str(exc)) from None
-    horizon, option_horizon, gamma = env.get("horizon", 250), env.get("option_horizon", 20), env.get("gamma", 0.99)
-    for key, value in (("horizon", horizon), ("option_horizon", option_horizon)):
-        if not isinstance(value, int) or value <= 0:
-            raise TaskError(f"env.{key}: must be a positive whole number of steps")
-    if not (isinstance(gamma, (int, float)) and 0 < gamma < 1):
-        raise TaskError("env.gamma: must lie strictly between 0 and 1")
+    horizon, option_horizon, gamma = _env_numbers(env, 250, 20)
 
     region_spec = raw.get("regions", {})
     try:
@@ -282,7 +286,7 @@ def parse_task(text: str, origin: str = "<task>") -> Task:
 
     learner_raw = dict(raw.get("learner", {}))
     if learner_raw.pop("kind", "ars") != "ars":
-        raise TaskError("learner.kind: only \"ars\" is available for rooms")
+        raise TaskError("learner.kind: only \"ars\" is available for rooms (\"td3\" is for env.kind = \"ant\")")
     learner = _dataclass_from(ARSConfig, learner_raw, "learner.")
     _positive(learner, "learner.", ("iterations", "directions", "top", "noise", "step_size", "success_bonus"))
     if learner.crash_penalty < 0:
@@ -293,21 +297,90 @@ def parse_task(text: str, origin: str = "<task>") -> Task:
         raise TaskError("learner.normalization: choose \"per-dimension\" or \"none\"")
     if not learner.hidden or any(not isinstance(h, int) or h <= 0 for h in learner.hidden):
         raise TaskError("learner.hidden: a list of positive layer widths, e.g. [30, 30]")
+    avi = _avi(raw)
+    ravi = _dataclass_from(RAVIConfig, raw.get("ravi", {}), "ravi.")
+    _positive(ravi, "ravi.", ("bound_states", "bound_rollouts", "vi_sweeps"))
+    if ravi.vi_tolerance < 0:
+        raise TaskError("ravi.vi_tolerance: must be >= 0")
+    evaluation = _evaluation(raw)
+    return Task(name=name, seed=seed, algorithm=algorithm, layout=layout, regions=regions, edges=edges,
+                region_spec=region_spec, edge_spec=edge_spec, horizon=horizon, option_horizon=option_horizon,
+                gamma=float(gamma), learner=learner, avi=avi, ravi=ravi, evaluation=evaluation, source_text=text)
+
+
+def _env_numbers(env: dict[str, Any], horizon: int, option_horizon: int) -> tuple[int, int, float]:
+    horizon, option_horizon = env.get("horizon", horizon), env.get("option_horizon", option_horizon)
+    gamma = env.get("gamma", 0.99)
+    for key, value in (("horizon", horizon), ("option_horizon", option_horizon)):
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise TaskError(f"env.{key}: must be a positive whole number of steps")
+    if not (isinstance(gamma, (int, float)) and 0 < gamma < 1):
+        raise TaskError("env.gamma: must lie strictly between 0 and 1")
+    return horizon, option_horizon, float(gamma)
+
+
+def _avi(raw: dict[str, Any]) -> AVIConfig:
     avi = _dataclass_from(AVIConfig, raw.get("avi", {}), "avi.")
     _positive(avi, "avi.", ("rounds", "collect_rollouts", "estimate_rollouts", "vi_sweeps"))
     if avi.start_sampling not in ("centre", "uniform"):
         raise TaskError("avi.start_sampling: choose \"centre\" or \"uniform\"")
     if avi.vi_tolerance < 0:
         raise TaskError("avi.vi_tolerance: must be >= 0")
-    ravi = _dataclass_from(RAVIConfig, raw.get("ravi", {}), "ravi.")
-    _positive(ravi, "ravi.", ("bound_states", "bound_rollouts", "vi_sweeps"))
-    if ravi.vi_tolerance < 0:
-        raise TaskError("ravi.vi_tolerance: must be >= 0")
+    return avi
+
+
+def _evaluation(raw: dict[str, Any]) -> EvalConfig:
     evaluation = _dataclass_from(EvalConfig, raw.get("evaluation", {}), "evaluation.")
     _positive(evaluation, "evaluation.", ("episodes",))
-    return Task(name=name, seed=seed, algorithm=algorithm, layout=layout, regions=regions, edges=edges,
+    return evaluation
+
+
+def _parse_ant_task(raw: dict[str, Any], text: str, name: str, seed: int, algorithm: str) -> Task:
+    """An ant maze task (facts §6): the maze's own regions and graph, TD3 options."""
+    env = raw["env"]
+    _take(env, "env.", {"kind", "maze", "horizon", "gamma", "option_horizon"})
+    maze = env.get("maze", "AntMaze")
+    if maze not in MAZES:
+        raise TaskError(f"env.maze: unknown maze {maze!r}; choose one of {', '.join(MAZES)}")
+    if algorithm != "a-avi":
+        raise TaskError("algorithm: the ant mazes support \"a-avi\" only (R-AVI's bounds are for the rooms)")
+    horizon, option_horizon, gamma = _env_numbers(env, 500, 100)
+    region_spec = raw.get("regions", {})
+    _take(region_spec, "regions.", {"kind"})
+    if region_spec.get("kind", "maze") != "maze":
+        raise TaskError("regions.kind: the ant mazes use their own regions (facts §6.2-6.4); write kind = \"maze\"")
+    regions = ant_regions(maze)
+    edge_spec = raw.get("edges", {})
+    kind = edge_spec.get("kind", "maze")
+    if kind == "maze":
+        _take(edge_spec, "edges.", {"kind"})
+        edges = [list(out) for out in ANT_EDGES[maze]]
+    elif kind == "explicit":
+        edges = _edges(edge_spec, "explicit", None, regions)
+    else:
+        raise TaskError(f"edges.kind: unknown kind {kind!r} for an ant maze; choose \"maze\" or \"explicit\"")
+    if edges[regions.goal]:
+        raise TaskError(f"edges: the goal region {regions.names[regions.goal]} has an out-edge; remove it")
+    if regions.goal not in reachable(edges, regions.initial):
+        raise TaskError("edges: no path from the start region to the goal; add edges")
+    learner_raw = dict(raw.get("learner", {}))
+    if learner_raw.pop("kind", "td3") != "td3":
+        raise TaskError("learner.kind: the ant mazes train options with \"td3\"")
+    learner = _dataclass_from(TD3Config, learner_raw, "learner.")
+    _positive(learner, "learner.", ("actor_lr", "critic_lr", "tau", "target_every", "actor_every", "batch_size",
+                                    "buffer_size", "steps", "exploration_std", "train_every"))
+    if not 0 < learner.gamma < 1:
+        raise TaskError("learner.gamma: the TD discount must lie strictly between 0 and 1")
+    if len(learner.hidden) != 2 or any(not isinstance(h, int) or h <= 0 for h in learner.hidden):
+        raise TaskError("learner.hidden: two positive layer widths, e.g. [300, 300]")
+    if learner.warmup < 0 or learner.push_penalty < 0:
+        raise TaskError("learner.warmup and learner.push_penalty: must be >= 0")
+    if "ravi" in raw:
+        raise TaskError("ravi: the ant mazes support A-AVI only; remove the [ravi] table")
+    return Task(name=name, seed=seed, algorithm=algorithm, layout=None, regions=regions, edges=edges,
                 region_spec=region_spec, edge_spec=edge_spec, horizon=horizon, option_horizon=option_horizon,
-                gamma=float(gamma), learner=learner, avi=avi, ravi=ravi, evaluation=evaluation, source_text=text)
+                gamma=gamma, learner=learner, avi=_avi(raw), evaluation=_evaluation(raw), source_text=text,
+                maze=maze)
 
 
 def load_task(path: str | Path) -> Task:

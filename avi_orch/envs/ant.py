@@ -6,18 +6,24 @@ softness, motors with ctrlrange ±30 and gear 1, a plain floor and no camera.
 Mazes are data: a structure grid (1 wall, 0 free, r robot, M movable block,
 -1 chasm) scaled by 8, walls 4 high; AntFall stands on platforms 4 high.
 
-Status: environments only (issue #5 is open). The TD3 learner and the ant
-pipeline are not written yet.
+``AntBatch`` holds B copies of a maze's physics as one (B, nstate) array and
+steps them together with ``mujoco.rollout`` (one C call per control step);
+the gym env ``AntMazeEnv`` steps the same physics one copy at a time. Both
+start every control step from a zero solver warm start, so a state array is
+the whole simulator state: batched and single-env trajectories agree exactly,
+and a checkpointed state resumes bit-identically.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import mujoco
+import mujoco.rollout
 import numpy as np
 
 SCALING = 8.0
@@ -99,6 +105,76 @@ def build_spec(maze: MazeSpec) -> mujoco.MjSpec:
     return spec
 
 
+@lru_cache(maxsize=4)
+def maze_model(maze: str) -> mujoco.MjModel:
+    if maze not in MAZES:
+        raise ValueError(f"maze: unknown maze {maze!r}; choose one of {sorted(MAZES)}")
+    return build_spec(MAZES[maze]).compile()
+
+
+STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS  # [time, qpos, qvel]: everything that evolves
+
+
+def observation_dim(maze: str) -> int:
+    n = 2 if MAZES[maze].block else 0
+    return 15 + n + 14 + n + 1
+
+
+class AntBatch:
+    """B copies of one maze's physics as a (B, nstate) array, stepped together (facts §6.1).
+
+    Rows of a state array are [time, qpos, qvel]; ``step`` runs the 5 physics
+    substeps of one control period for all rows in one ``mujoco.rollout`` call.
+    """
+
+    def __init__(self, maze: str) -> None:
+        self.maze = maze
+        self.model = maze_model(maze)
+        self.data = mujoco.MjData(self.model)
+        self.n_block = 2 if MAZES[maze].block else 0
+        self.nq, self.nv = self.model.nq, self.model.nv
+        self.nstate = mujoco.mj_stateSize(self.model, STATE)
+        self.obs_dim = observation_dim(maze)
+        self.init_qpos = self.data.qpos.copy()
+
+    def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """States for start samples: [x, y(, block_1, block_2)] or full observations (facts §6.1).
+
+        The ant's joints get the reference's reset noise first: qpos ± U(0.1), qvel 0.1·N(0, 1),
+        block joints at rest; a full observation then overwrites qpos and qvel, a short
+        sample only the torso xy (and the block displacements).
+        """
+        starts = np.atleast_2d(np.asarray(starts, dtype=float))
+        b, n = len(starts), self.n_block
+        state = np.zeros((b, self.nstate))
+        qpos, qvel = state[:, 1:1 + self.nq], state[:, 1 + self.nq:]
+        qpos[:] = self.init_qpos
+        qpos[:, :15] += rng.uniform(-0.1, 0.1, size=(b, 15))
+        qvel[:, :14] = 0.1 * rng.standard_normal((b, 14))
+        if starts.shape[1] >= 29 + 2 * n:  # a full observation (a state collected in D)
+            qpos[:, :15 + n] = starts[:, :15 + n]
+            qvel[:, :14 + n] = starts[:, 15 + n:29 + 2 * n]
+        elif starts.shape[1] >= 2:
+            qpos[:, :2] = starts[:, :2]
+            if n and starts.shape[1] >= 4:
+                qpos[:, 15:17] = starts[:, 2:4]
+        return state
+
+    def step(self, state: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        control = np.repeat(np.clip(actions, -30.0, 30.0)[:, None, :], FRAME_SKIP, axis=1)
+        out, _ = mujoco.rollout.rollout(self.model, self.data, state, control, persistent_pool=False)
+        return out[:, -1]
+
+    def obs(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
+        n, q0, v0 = self.n_block, 1, 1 + self.nq
+        t = np.broadcast_to(np.asarray(t, dtype=float), (len(state),))
+        return np.concatenate([state[:, q0:q0 + 15 + n], state[:, v0:v0 + 14 + n], 0.001 * t[:, None]], axis=1)
+
+    @staticmethod
+    def xy(state: np.ndarray) -> np.ndarray:
+        return state[:, 1:3]
+
+
 class AntMazeEnv(gym.Env):
     """The ant in a maze: observation qpos[:15(+2)] + qvel[:14(+2)] + [0.001 t] (30 or 34 dims).
 
@@ -110,13 +186,11 @@ class AntMazeEnv(gym.Env):
 
     def __init__(self, maze: str = "AntMaze", goal: tuple[tuple[float, float], tuple[float, float]] | None = None,
                  horizon: int | None = None, render_mode: str | None = None) -> None:
-        if maze not in MAZES:
-            raise ValueError(f"maze: unknown maze {maze!r}; choose one of {sorted(MAZES)}")
+        self.batch = AntBatch(maze)
         self.maze = MAZES[maze]
-        self.model = build_spec(self.maze).compile()
+        self.model = self.batch.model
         self.data = mujoco.MjData(self.model)
-        self.n_block = 2 if self.maze.block else 0
-        self.init_qpos = self.data.qpos.copy()
+        self.n_block = self.batch.n_block
         self.horizon = horizon or self.maze.horizon
         self.goal = np.array(goal or GOALS[maze], dtype=float)
         self.render_mode = render_mode
@@ -137,17 +211,10 @@ class AntMazeEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
-        qpos = self.init_qpos.copy()
-        qpos[:15] += self.np_random.uniform(-0.1, 0.1, size=15)
-        qpos[15:] = 0.0  # block displacements
-        self.data.qpos[:] = qpos
-        self.data.qvel[:] = 0.1 * self.np_random.standard_normal(self.model.nv)
-        self.data.qvel[14:] = 0.0
-        if options and "xy" in options:  # a start sample: torso xy (and the block displacements)
-            start = np.asarray(options["xy"], dtype=float)
-            self.data.qpos[:2] = start[:2]
-            if self.n_block and len(start) >= 4:
-                self.data.qpos[15:17] = start[2:4]
+        # a start sample: torso xy (and the block displacements), or a full observation
+        start = np.asarray(options["xy"], dtype=float) if options and "xy" in options else np.empty(0)
+        state = self.batch.reset(start[None], self.np_random)[0]
+        mujoco.mj_setState(self.model, self.data, state, STATE)
         mujoco.mj_forward(self.model, self.data)
         self._t = 0
         return self._obs(), {}
@@ -155,6 +222,7 @@ class AntMazeEnv(gym.Env):
     def step(self, action: np.ndarray):
         was_in_goal = self._in_goal()
         self.data.ctrl[:] = np.clip(action, -30.0, 30.0)
+        self.data.qacc_warmstart[:] = 0.0  # as AntBatch: each control step starts the solver cold
         mujoco.mj_step(self.model, self.data, nstep=FRAME_SKIP)
         self._t += 1
         reached = self._in_goal() and not was_in_goal

@@ -10,16 +10,34 @@ Where the paper and the code differ we follow the code, as marked: one
 gradient step per env step, the actor updated every step (no delayed policy
 update), target networks updated every 2 train steps.
 
-Status: the learner only (issue #5 is open); it is not wired into the ant pipeline yet.
+``train_td3`` trains one edge's option for a round (facts §3.2, §3.4) in the
+edge MDP: start states from D_source, the episode ends on entering any other
+region or after ``max_steps + 1`` steps, reward −‖xy − centre(target)‖ each
+step. Deliberate change (Q17): a timeout is *not* a terminal for the TD
+target (``timeout_terminal = false``); the reference's behaviour is
+``timeout_terminal = true``.
+
+Speed (measured in bench/ant_bench.py against bench/plain_td3.py): fused Adam,
+the critic's parameters frozen while the actor's loss backpropagates through
+it, and one foreach lerp for the target networks. The env step (one mujoco
+rollout call) is ~4% of a training step; the update is the cost.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import nn
+
+if TYPE_CHECKING:
+    from avi_orch.envs.ant import AntBatch
+    from avi_orch.regions import RegionSet
 
 
 @dataclass(frozen=True)
@@ -36,6 +54,11 @@ class TD3Config:
     exploration_std: float = 3.0  # = 0.1 x the action bound 30
     batch_size: int = 100
     buffer_size: int = 200_000
+    train_every: int = 1  # [code] one train step per env step; the paper: every 2 env steps
+    steps: int = 100_000  # counted env steps per option per A-AVI round (whole episodes, as the code)
+    warmup: int = 500  # first round only: steps of the noisy initial policy, no updates, not counted
+    timeout_terminal: bool = False  # True: the reference's Q17 (a timeout ends the TD target)
+    push_penalty: float = 10.0  # AntPush: subtracted while the block's y displacement exceeds 0.01
 
 
 class Actor(nn.Module):
@@ -81,6 +104,27 @@ class ReplayBuffer:
         self.ptr = (i + 1) % self.size
         self.full |= self.ptr == 0
 
+    FIELDS = ("obs", "act", "rew", "next_obs", "done")
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The filled part of the ring as plain arrays plus the write position (for npz)."""
+        n = len(self)
+        return {k: getattr(self, k)[:n].copy() for k in self.FIELDS} | {"ptr": np.array(self.ptr)}
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore ``state()``: exactly when the capacity matches, else the newest transitions in order."""
+        n, ptr = len(arrays["rew"]), int(arrays["ptr"])
+        full = ptr < n  # a full ring's write position lies inside it
+        order = np.r_[ptr:n, 0:ptr] if full else np.arange(n)
+        if n == self.size or not full:  # the same layout fits as it is
+            keep = np.arange(min(n, self.size))
+            self.ptr, self.full = (ptr if full else n) % self.size, n == self.size
+        else:
+            keep = order[-self.size:]
+            self.ptr, self.full = len(keep) % self.size, len(keep) == self.size
+        for k in self.FIELDS:
+            getattr(self, k)[:len(keep)] = arrays[k][keep]
+
     def sample(self, n: int, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
         idx = rng.integers(len(self), size=n)
         return tuple(torch.from_numpy(a[idx]) for a in (self.obs, self.act, self.rew, self.next_obs, self.done))
@@ -97,8 +141,8 @@ class TD3:
         self.critics_target = nn.ModuleList([Critic(obs_dim, act_dim, config.hidden) for _ in range(2)])
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.critics_target.load_state_dict(self.critics.state_dict())
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=config.critic_lr)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=config.critic_lr, fused=True)
         self.buffer = ReplayBuffer(obs_dim, act_dim, config.buffer_size)
         self.train_steps = 0
 
@@ -124,45 +168,131 @@ class TD3:
         out = {"critic_loss": float(critic_loss.detach())}
         self.train_steps += 1
         if self.train_steps % cfg.actor_every == 0:
-            actor_loss = -self.critics[0](obs, self.actor(obs)).mean()
+            critic = self.critics[0]
+            critic.requires_grad_(False)  # the actor's loss needs no critic weight gradients
+            actor_loss = -critic(obs, self.actor(obs)).mean()
             self.actor_opt.zero_grad()
             actor_loss.backward()
             self.actor_opt.step()
+            critic.requires_grad_(True)
             out["actor_loss"] = float(actor_loss.detach())
         if self.train_steps % cfg.target_every == 0:
             with torch.no_grad():
-                for net, tgt in ((self.actor, self.actor_target), (self.critics, self.critics_target)):
-                    for p, tp in zip(net.parameters(), tgt.parameters(), strict=True):
-                        tp.lerp_(p, cfg.tau)
+                torch._foreach_lerp_(self._target_params, self._online_params, cfg.tau)
         return out
+
+    @property
+    def _online_params(self) -> list[torch.Tensor]:
+        return [*self.actor.parameters(), *self.critics.parameters()]
+
+    @property
+    def _target_params(self) -> list[torch.Tensor]:
+        return [*self.actor_target.parameters(), *self.critics_target.parameters()]
 
     # ------------------------------------------------------------------ persistence
     def state(self) -> dict[str, object]:
-        """All learner state as tensors and plain values (loadable with ``weights_only=True``)."""
-        b = self.buffer
+        """Networks, targets, optimisers, counters and RNGs as tensors (``torch.load(weights_only=True)``).
+
+        The replay buffer is separate (``replay``): plain arrays, stored as npz.
+        """
         return {
             "actor": self.actor.state_dict(), "critics": self.critics.state_dict(),
             "actor_target": self.actor_target.state_dict(), "critics_target": self.critics_target.state_dict(),
             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-            "buffer": {k: torch.from_numpy(getattr(b, k)[:len(b)].copy())
-                       for k in ("obs", "act", "rew", "next_obs", "done")},
-            "buffer_ptr": b.ptr, "buffer_full": b.full, "train_steps": self.train_steps,
-            "rng": str(self.rng.bit_generator.state), "torch_rng": torch.get_rng_state(),
+            "train_steps": self.train_steps, "rng": json.dumps(self.rng.bit_generator.state),
+            "torch_rng": torch.get_rng_state(),
         }
 
-    def load_state(self, state: dict[str, object]) -> None:
-        import ast
+    def replay(self) -> dict[str, np.ndarray]:
+        return self.buffer.state()
 
+    def load_state(self, state: dict[str, object], replay: dict[str, np.ndarray] | None = None,
+                   rngs: bool = True) -> None:
+        """Restore ``state()`` (and a ``replay()``); ``rngs=False`` keeps this learner's own RNG streams."""
         self.actor.load_state_dict(state["actor"])
         self.critics.load_state_dict(state["critics"])
         self.actor_target.load_state_dict(state["actor_target"])
         self.critics_target.load_state_dict(state["critics_target"])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
-        b = self.buffer
-        for k, v in state["buffer"].items():
-            getattr(b, k)[: len(v)] = v.numpy()
-        b.ptr, b.full = int(state["buffer_ptr"]), bool(state["buffer_full"])
         self.train_steps = int(state["train_steps"])
-        self.rng.bit_generator.state = ast.literal_eval(state["rng"])
-        torch.set_rng_state(state["torch_rng"])
+        if rngs:
+            self.rng.bit_generator.state = json.loads(state["rng"])
+            torch.set_rng_state(state["torch_rng"])
+        if replay is not None:
+            self.buffer.load(replay)
+
+
+@dataclass
+class TD3Progress:
+    """Counters of one ``train_td3`` call; with the learner's state, enough to resume it bit-identically."""
+
+    steps: int = 0  # counted env steps
+    warmup_done: int = 0
+    episodes: int = 0
+    successes: deque[bool] = field(default_factory=lambda: deque(maxlen=20))  # recent training episodes
+
+    @property
+    def recent_success(self) -> float:
+        return float(np.mean(self.successes)) if self.successes else 0.0
+
+
+@dataclass(frozen=True)
+class EdgeMDP:
+    """The per-edge training MDP of facts §3.2 in a batched simulator (see ``avi_orch.envs.ant.AntBatch``)."""
+
+    batch: AntBatch
+    regions: RegionSet  # over the torso xy
+    source: int
+    target: int
+    max_steps: int
+    push_penalty: float = 0.0  # AntPush only
+
+    def reward(self, obs: np.ndarray) -> float:
+        xy = obs[:2]
+        r = -float(np.linalg.norm(xy - self.regions.regions[self.target].centre))
+        if self.push_penalty and obs[16] > 0.01:  # the block pushed north jams the exit
+            r -= self.push_penalty
+        return r
+
+
+def train_td3(agent: TD3, mdp: EdgeMDP, sample_starts: Callable[[int, np.random.Generator], np.ndarray],
+              progress: TD3Progress, warmup: int, total: int,
+              on_episode: Callable[[TD3Progress], None] | None = None) -> TD3Progress:
+    """Run whole episodes of the edge MDP until ``total`` counted steps, one update per counted step.
+
+    The first ``warmup`` steps (first round only) fill the buffer with the noisy initial policy and
+    are neither trained on nor counted; every ``train_every`` counted steps get one update (1: the
+    code). ``on_episode`` is called after every episode (checkpoints, progress reports); the loop
+    only stops between episodes, so a checkpoint there resumes exactly.
+    """
+    cfg, rng = agent.config, agent.rng
+    batch, regions = mdp.batch, mdp.regions
+    while progress.warmup_done < warmup or progress.steps < total:
+        state = batch.reset(sample_starts(1, rng), rng)
+        obs = batch.obs(state, 0)[0]
+        success = False
+        for t in range(1, mdp.max_steps + 2):  # at most max_steps + 1 steps (facts §6.1)
+            act = agent.act(obs, explore=True)
+            state = batch.step(state, act[None])
+            next_obs = batch.obs(state, t)[0]
+            region = int(regions.locate(next_obs[None, :2])[0])
+            terminated = region >= 0 and region != mdp.source
+            timeout = not terminated and t > mdp.max_steps
+            done = terminated or (timeout and cfg.timeout_terminal)
+            agent.buffer.add(obs, act, mdp.reward(next_obs), next_obs, done)
+            if progress.warmup_done < warmup:
+                progress.warmup_done += 1
+            else:
+                progress.steps += 1
+                if len(agent.buffer) >= cfg.batch_size and progress.steps % cfg.train_every == 0:
+                    agent.update()
+            obs = next_obs
+            if terminated or timeout:
+                success = region == mdp.target
+                break
+        progress.episodes += 1
+        progress.successes.append(success)
+        if on_episode is not None:
+            on_episode(progress)
+    return progress

@@ -1,4 +1,4 @@
-"""The ant mazes on real MuJoCo physics (issue #5 groundwork: environments only)."""
+"""The ant mazes on real MuJoCo physics: build, step, reset, blocks, chasm, regions, batched = single-env physics."""
 
 import mujoco
 import numpy as np
@@ -64,15 +64,46 @@ def test_goal_reward_is_one():
     assert 1.0 in rewards
 
 
-def test_rendering_without_gl_fails_clearly():
-    env = AntMazeEnv("AntMaze", render_mode="rgb_array")
-    env.reset(seed=0)
+RENDER = """
+import numpy as np
+from avi_orch.envs.ant import AntMazeEnv
+env = AntMazeEnv("AntMaze", render_mode="rgb_array")
+env.reset(seed=0)
+env.step(np.zeros(8))
+try:
+    frame = env.render()
+    print("frame", frame.shape, float(frame.std()))
+except RuntimeError as exc:
+    print("error", exc)
+"""
+
+
+def _render(gl: str) -> str:
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "DISPLAY"} | {"MUJOCO_GL": gl}
+    out = subprocess.run([sys.executable, "-c", RENDER], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_rendering_without_gl_fails_clearly_but_stepping_works():
+    line = _render("glfw")  # no DISPLAY: no OpenGL context
+    assert line.startswith("error") and "OpenGL" in line and "MUJOCO_GL=egl" in line
+
+
+def test_headless_rendering_with_egl():
     try:
-        frame = env.render()
-    except RuntimeError as exc:
-        assert "OpenGL" in str(exc)
-    else:
-        assert frame.shape == (480, 480, 3)
+        import ctypes.util
+
+        if not ctypes.util.find_library("EGL"):
+            pytest.skip("no libEGL on this machine")
+    except ImportError:
+        pytest.skip("no ctypes")
+    line = _render("egl")
+    assert line.startswith("frame (480, 480, 3)") and float(line.split()[-1]) > 10  # an image, not a blank
 
 
 def test_region_map_on_known_positions():
@@ -116,3 +147,61 @@ def test_gym_registration_and_top_down_map(tmp_path):
     counts = ant_map("AntFall", tmp_path / "fall.png")
     assert counts == {"wall": 16, "chasm": 2, "block": 1}  # facts §6.4 structure
     assert mpimg.imread(tmp_path / "fall.png").std() > 0.05
+
+
+def test_fall_block_in_the_chasm_can_be_crossed():
+    env = AntMazeEnv("AntFall")
+    env.reset(seed=0)
+    env.data.qpos[15] = 8.0  # push the block north over the chasm; it falls in
+    mujoco.mj_forward(env.model, env.data)
+    for _ in range(30):
+        env.step(np.zeros(8))
+    assert env.data.xpos[env.model.body("block").id][1] == pytest.approx(16.0)  # it fills the chasm cell
+    # launch the ant north from the platform south of the chasm: it slides across on the block
+    env.data.qpos[:3] = [8.0, 11.0, 4.75]
+    env.data.qvel[:] = 0.0
+    env.data.qvel[1] = 12.0
+    mujoco.mj_forward(env.model, env.data)
+    heights = []
+    for _ in range(40):
+        env.step(np.zeros(8))
+        heights.append(env.data.qpos[2])
+    assert env.data.qpos[1] > 19.0 and min(heights) > 4.0  # past the chasm (y 12-20), never below the platforms
+    # without the block the same spot is a hole: the ant falls to the chasm floor
+    hole = AntMazeEnv("AntFall")
+    hole.reset(seed=0)
+    hole.data.qpos[:3] = [8.0, 16.0, 4.75]
+    mujoco.mj_forward(hole.model, hole.data)
+    for _ in range(20):
+        hole.step(np.zeros(8))
+    assert hole.data.qpos[2] < 2.0
+
+
+@pytest.mark.parametrize("maze", ["AntMaze", "AntPush"])
+def test_batched_physics_matches_the_gym_env_exactly(maze):
+    from avi_orch.envs.ant import STATE, AntBatch
+
+    env = AntMazeEnv(maze)
+    obs, _ = env.reset(seed=3)
+    batch = AntBatch(maze)
+    state = np.empty((1, batch.nstate))
+    mujoco.mj_getState(env.model, env.data, state[0], STATE)
+    rng = np.random.default_rng(0)
+    for t in range(1, 31):
+        action = rng.uniform(-30, 30, 8)
+        obs, *_ = env.step(action)
+        state = batch.step(np.repeat(state, 3, axis=0), np.repeat(action[None], 3, axis=0))[:1]
+        np.testing.assert_array_equal(batch.obs(state, t)[0], obs)
+
+
+def test_reset_from_a_full_observation_restores_the_ant():
+    from avi_orch.envs.ant import AntBatch
+
+    batch = AntBatch("AntPush")
+    rng = np.random.default_rng(0)
+    state = batch.reset(np.array([[0.0, 0.0, 0.3, 0.0]]), rng)
+    for _ in range(5):
+        state = batch.step(state, rng.uniform(-30, 30, (1, 8)))
+    obs = batch.obs(state, 5)  # a state collected in D is an observation
+    again = batch.reset(obs, rng)
+    np.testing.assert_array_equal(batch.obs(again, 5), obs)  # qpos and qvel, block joints included

@@ -1,4 +1,4 @@
-"""TD3 learner (issue #5 groundwork): it improves a trivial edge, and its state round-trips exactly."""
+"""TD3 learner: it improves a trivial edge, and its state (torch) and replay buffer (npz) round-trip exactly."""
 
 import io
 
@@ -55,14 +55,17 @@ def test_state_round_trip_continues_bit_identically():
     for _ in range(5):
         episode(a, True, False, rng_a, warmup=True)
     run(a, 3, rng_a)
-    blob = io.BytesIO()
+    blob, replay = io.BytesIO(), io.BytesIO()
     torch.save(a.state(), blob)
+    np.savez(replay, **a.replay())
     env_state = rng_a.bit_generator.state
     run(a, 3, rng_a)  # uninterrupted
 
     b = TD3(1, 1, 1.0, CFG, seed=99)  # a fresh process would build it with any seed, then load
     blob.seek(0)
-    b.load_state(torch.load(blob, weights_only=True))
+    replay.seek(0)
+    with np.load(replay, allow_pickle=False) as arrays:
+        b.load_state(torch.load(blob, weights_only=True), dict(arrays))
     rng_b = np.random.default_rng()
     rng_b.bit_generator.state = env_state
     run(b, 3, rng_b)
@@ -70,3 +73,16 @@ def test_state_round_trip_continues_bit_identically():
         assert torch.equal(p, q), k
     assert len(a.buffer) == len(b.buffer) > 0
     np.testing.assert_array_equal(a.buffer.obs, b.buffer.obs)
+
+
+def test_replay_buffer_state_round_trips_and_shrinks_to_the_newest():
+    a = TD3(1, 1, 1.0, TD3Config(hidden=(8, 8), buffer_size=4), seed=0)
+    for i in range(6):  # the ring wraps: it holds 4, 5, 2, 3 and writes at 2 next
+        a.buffer.add(np.array([i]), np.array([0.0]), float(i), np.array([i + 1]), False)
+    assert a.replay()["rew"].tolist() == [4, 5, 2, 3] and int(a.replay()["ptr"]) == 2
+    same = TD3(1, 1, 1.0, TD3Config(hidden=(8, 8), buffer_size=4), seed=0)
+    same.buffer.load(a.replay())  # same capacity: the exact ring
+    assert same.replay()["rew"].tolist() == [4, 5, 2, 3] and same.buffer.ptr == 2 and same.buffer.full
+    small = TD3(1, 1, 1.0, TD3Config(hidden=(8, 8), buffer_size=3), seed=0)
+    small.buffer.load(a.replay())  # smaller: the newest three, oldest first
+    assert small.replay()["rew"].tolist() == [3, 4, 5] and small.buffer.full

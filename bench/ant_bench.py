@@ -1,0 +1,212 @@
+"""AntMaze benchmark: TD3 throughput against a plain single-file TD3, then A-AVI rounds at a stated budget.
+
+1. Throughput on one core at the reference's sizes (300-300, batch 100, one update per env step):
+   avi-orch's TD3 loop (``train_td3`` in AntMaze's edge start -> r1) and ``bench/plain_td3.py``,
+   alternated A B A B so that drift hits both; it prints env steps/s (= updates/s), the update
+   and env-step costs, and the ratio. Then the critic updates of a round's 3 edges as 3 separate
+   models against one stacked model (batched matmuls), to see whether stacking the edges pays.
+2. ``jobs/ant_maze.toml`` through the real process pool for ``--rounds`` rounds with
+   ``--steps`` counted TD3 steps per option per round (the paper: 100,000 and 50 rounds).
+   Per round, from the store: samples, wall time, success rate of the hierarchical policy,
+   and per option the estimated probability of reaching its target (P̂ from the ADP table)
+   and its recent training-episode success.
+
+    python bench/ant_bench.py [--rounds 1] [--steps 100000] [--store artifacts/bench-ant] [--no-train]
+    python bench/ant_bench.py --report ant-maze-100000     # the report again, from the store
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+
+def ours(total: int, warmup: int = 500, train_every: int = 1) -> dict[str, float]:
+    import torch
+
+    from avi_orch.ant_stages import AntProblem
+    from avi_orch.learners.td3 import TD3, EdgeMDP, TD3Config, TD3Progress, train_td3
+    from avi_orch.task import load_task
+
+    torch.set_num_threads(1)
+    problem = AntProblem(load_task(ROOT / "jobs" / "ant_maze.toml").problem())
+    agent = TD3(problem.obs_dim, 8, 30.0, TD3Config(train_every=train_every), 0)
+    mdp = EdgeMDP(problem.batch, problem.regions, 0, 1, problem.option_horizon)
+    rng = np.random.default_rng(0)
+
+    def sampler(n: int, r: np.random.Generator) -> np.ndarray:
+        return problem.default_starts(0, n, r)
+
+    progress = TD3Progress()
+    train_td3(agent, mdp, sampler, progress, warmup, 0)  # fill the buffer first, as the plain loop does
+    t0 = time.perf_counter()
+    train_td3(agent, mdp, sampler, progress, 0, total)
+    wall = time.perf_counter() - t0
+    n = 300
+    t1 = time.perf_counter()
+    for _ in range(n):
+        agent.update()
+    update_ms = 1000 * (time.perf_counter() - t1) / n
+    state = problem.batch.reset(sampler(1, rng), rng)
+    t2 = time.perf_counter()
+    for t in range(n):
+        obs = problem.batch.obs(state, t)[0]
+        state = problem.batch.step(state, agent.act(obs, True)[None])
+    env_ms = 1000 * (time.perf_counter() - t2) / n
+    return {"steps_per_s": progress.steps / wall, "update_ms": update_ms, "env_ms": env_ms}
+
+
+def throughput(steps: int) -> None:
+    import plain_td3
+
+    variants = {"avi-orch": ours, "plain": plain_td3.main, "avi-orch train_every=2": lambda n: ours(n, train_every=2)}
+    results: dict[str, list[dict[str, float]]] = {name: [] for name in variants}
+    for trial in range(2):
+        for name, fn in variants.items():
+            r = fn(steps)
+            results[name].append(r)
+            print(f"  trial {trial + 1} {name:22}: {r['steps_per_s']:6.1f} env steps/s, "
+                  f"update {r['update_ms']:.2f} ms, env step {r['env_ms']:.3f} ms", flush=True)
+    mean = {name: float(np.mean([r["steps_per_s"] for r in rs])) for name, rs in results.items()}
+    print(f"TD3 env steps/s on one core (300-300, batch 100): avi-orch {mean['avi-orch']:.1f} "
+          f"(= updates/s), plain {mean['plain']:.1f} (= updates/s), ratio {mean['avi-orch'] / mean['plain']:.2f}x; "
+          f"with the paper's one update per 2 env steps {mean['avi-orch train_every=2']:.1f} "
+          f"({mean['avi-orch train_every=2'] / mean['plain']:.2f}x)")
+
+
+def stacked(agents: int = 3, n: int = 300) -> None:
+    """Would one stacked model for a round's edges be faster? Critic updates of K agents, as K separate
+    ``Critic`` pairs or as one module with (2K, ·, ·) weights and batched matmuls (the same FLOPs)."""
+    import torch
+    from torch import nn
+
+    from avi_orch.learners.td3 import Critic
+
+    torch.set_num_threads(1)
+    obs, act, target = torch.randn(100, 30), torch.randn(100, 8), torch.randn(100)
+    separate = [nn.ModuleList([Critic(30, 8, (300, 300)) for _ in range(2)]) for _ in range(agents)]
+    opts = [torch.optim.Adam(c.parameters(), fused=True) for c in separate]
+    k = 2 * agents
+
+    def weights(fan_in: int, fan_out: int) -> tuple[nn.Parameter, nn.Parameter]:
+        b = fan_in ** -0.5
+        return (nn.Parameter(torch.empty(k, fan_in, fan_out).uniform_(-b, b)),
+                nn.Parameter(torch.empty(k, 1, fan_out).uniform_(-b, b)))
+
+    (w1, b1), (w2, b2), (w3, b3) = weights(30, 300), weights(308, 300), weights(300, 1)
+    opt = torch.optim.Adam([w1, b1, w2, b2, w3, b3], fused=True)
+
+    def one_separate() -> None:
+        for critics, o in zip(separate, opts, strict=True):
+            loss = sum(nn.functional.huber_loss(c(obs, act), target) for c in critics)
+            o.zero_grad()
+            loss.backward()
+            o.step()
+
+    def one_stacked() -> None:
+        x = torch.relu(torch.baddbmm(b1, obs.expand(k, -1, -1), w1))
+        x = torch.relu(torch.baddbmm(b2, torch.cat([x, act.expand(k, -1, -1)], -1), w2))
+        q = torch.baddbmm(b3, x, w3).squeeze(-1)
+        loss = nn.functional.huber_loss(q, target.expand(k, -1), reduction="none").mean(1).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    times: dict[str, list[float]] = {"separate": [], "stacked": []}
+    for _ in range(2):
+        for name, fn in (("separate", one_separate), ("stacked", one_stacked)):
+            for _ in range(20):
+                fn()
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            times[name].append(1000 * (time.perf_counter() - t0) / n)
+    a, b = np.mean(times["separate"]), np.mean(times["stacked"])
+    print(f"critic updates of {agents} agents, one core: separate {a:.2f} ms, one stacked model {b:.2f} ms "
+          f"(ratio {a / b:.2f}x)")
+
+
+def train(rounds: int, steps: int, store_root: str, workers: int) -> None:
+    from avi_orch.pipeline import AAVI, prepare_run, progress_printer
+    from avi_orch.scheduler import Scheduler, process_pool
+    from avi_orch.store import Store
+    from avi_orch.task import apply_overrides, parse_task
+
+    text = apply_overrides((ROOT / "jobs" / "ant_maze.toml").read_text(),
+                           [f"avi.rounds={rounds}", f"learner.steps={steps}"])
+    task = parse_task(text, "jobs/ant_maze.toml")
+    run = f"ant-maze-{steps}"
+    store = Store(store_root)
+    offset = prepare_run(store, task, run, force=True)
+    print(f"AntMaze: {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} workers")
+    scheduler = Scheduler(store, run, lambda: process_pool(workers), clock_offset=offset,
+                          on_event=progress_printer(print, False))
+    try:
+        AAVI(task, store, scheduler, print).run()
+    finally:
+        scheduler.close()
+    store.set_status(run, "done")
+    report(store, run, task.avi.estimate_rollouts)
+
+
+def report(store, run: str, estimate_rollouts: int = 50) -> None:
+    """Per round, from the store: samples, wall, success, and per option P̂(reach target) and recent success."""
+    ev = store.table("evaluations", run=run)
+    adp = store.table("adp", run=run)
+    jobs = store.table("jobs", run=run)
+    for _, row in ev.iterrows():
+        i = int(row.iteration)
+        print(f"round {i}: samples {int(row.samples):,}, wall {row.wall_seconds:.0f} s, "
+              f"success {row.success_rate:.3f} over {int(row.episodes)} episodes, plan {row.plan}")
+        train_jobs = jobs[(jobs.kind == "train") & (jobs["round"] == i) & (jobs.status == "done")]
+        for (source, target), rows in adp[adp.iteration == i].groupby(["source", "target"], sort=False):
+            reach = float(rows.loc[rows.successor == target, "probability"].sum())
+            edge = f"{source}->{target}"
+            job = train_jobs[train_jobs.edge == edge]
+            meta = store.meta(job.key.iloc[-1]) if len(job) else {}
+            seconds = float(job.seconds.iloc[-1]) if len(job) else float("nan")
+            print(f"  option {edge}: P(reach {target}) ~ {reach:.3f} (discounted by steps, "
+                  f"{estimate_rollouts} rollouts), training episodes' recent success "
+                  f"{meta.get('recent_success', float('nan')):.2f}, train job {seconds:.0f} s")
+            if "companions" in meta:  # the reward is -distance to the target: how close did training get?
+                replay = store.read(meta["companions"]["replay"])
+                n, ptr = len(replay["rew"]), int(replay["ptr"])
+                rew = replay["rew"][np.r_[ptr:n, 0:ptr] if ptr < n else np.arange(n)]
+                warm = f"warm-up (noisy initial policy) {-rew[:meta['warmup']].mean():.2f}, " if meta["warmup"] else ""
+                print(f"    mean distance to {target}'s centre per training step: {warm}"
+                      f"first 10k steps of the round {-rew[n - meta['samples']:][:10_000].mean():.2f}, "
+                      f"last 10k {-rew[-10_000:].mean():.2f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--throughput-steps", type=int, default=1500)
+    parser.add_argument("--store", default=str(ROOT / "artifacts" / "bench-ant"))
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--no-throughput", action="store_true")
+    parser.add_argument("--no-train", action="store_true")
+    parser.add_argument("--report", metavar="RUN", help="only print the per-round report of RUN from --store")
+    args = parser.parse_args()
+    if args.report:
+        from avi_orch.store import open_store
+
+        report(open_store(args.store), args.report)
+        return
+    if not args.no_throughput:
+        throughput(args.throughput_steps)
+        stacked()
+    if not args.no_train:
+        train(args.rounds, args.steps, args.store, args.workers)
+
+
+if __name__ == "__main__":
+    main()

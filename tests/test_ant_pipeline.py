@@ -1,0 +1,188 @@
+"""The ant pipeline: TD3 options through the real process pool, the replay buffer across rounds, resume."""
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from avi_orch import ant_stages, open_store
+from avi_orch.pipeline import AAVI, prepare_run
+from avi_orch.scheduler import Scheduler, process_pool
+from avi_orch.stages import JobSpec, checkpoint_path, execute
+from avi_orch.store import Store, read_payload
+from avi_orch.task import TaskError, load_task, parse_task
+
+from .conftest import JOBS
+from .test_resume import cli, run_cli, wait_for
+
+SMOKE = JOBS / "ant_maze_smoke.toml"
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ant")
+    task = load_task(SMOKE)
+    store = Store(root)
+    prepare_run(store, task, "smoke")
+    events = []
+    scheduler = Scheduler(store, "smoke", lambda: process_pool(2), on_event=lambda *e: events.append(e))
+    try:
+        AAVI(task, store, scheduler, echo=lambda s: None).run()
+    finally:
+        scheduler.close()
+    return root, task, events
+
+
+def test_ant_maze_smoke_end_to_end_through_the_process_pool(smoke_run):
+    root, task, _ = smoke_run
+    store = open_store(root)
+    ev = store.table("evaluations")
+    assert ev["iteration"].tolist() == [1, 2] and ev["plan"].iloc[-1] == "start -> r1 -> r2 -> goal"
+    jobs = store.table("jobs")
+    assert (jobs["status"] == "done").all() and len(jobs) == 2 * (3 + 4)
+    assert jobs.loc[jobs.kind == "train", "worker_pid"].nunique() == 2  # both pool workers trained options
+    # sample accounting (facts §7.1): TD3 steps + estimation + collection; warm-up and evaluation not counted
+    per_round = jobs[jobs.kind.isin(["train", "estimate", "collect"])].groupby("round")["samples"].sum().cumsum()
+    assert ev["samples"].tolist() == per_round.tolist()
+    train = jobs[jobs.kind == "train"]
+    assert train["samples"].between(task.learner.steps, task.learner.steps + task.option_horizon).all()
+
+
+def test_the_replay_buffer_is_stored_and_reloaded_across_rounds(smoke_run):
+    root, task, _ = smoke_run
+    store = open_store(root)
+    refs = store.run_refs("smoke")
+    assert (refs.stage == "replay").sum() == 6
+    assert store.table("catalog").query("kind == 'replay'").format.eq("npz").all()
+    train = refs[refs.stage == "train"]
+    for edge, group in train.groupby("edge"):
+        k1, k2 = group.sort_values("round").key.tolist()
+        m1, m2 = store.meta(k1), store.meta(k2)
+        replay1, replay2 = store.read(m1["companions"]["replay"]), store.read(m2["companions"]["replay"])
+        n1 = len(replay1["rew"])
+        assert replay1["obs"].shape[1] == 30 and n1 == task.learner.warmup + m1["samples"], edge
+        # round 2 continued round 1's buffer: its first n1 transitions are round 1's, then its own
+        np.testing.assert_array_equal(replay2["obs"][:n1], replay1["obs"])
+        assert len(replay2["rew"]) == n1 + m2["samples"]
+        # and its learner: the optimiser and update counters carried over
+        l1, l2 = store.read(k1), store.read(k2)
+        assert l2["train_steps"] == l1["train_steps"] + m2["samples"]
+        assert int(l2["critic_opt"]["state"][0]["step"]) == l2["train_steps"]
+        parents = json.loads(store.table("catalog").set_index("key").loc[k2, "parents"])
+        assert {k1, m1["companions"]["replay"]} <= set(parents)  # round 2's inputs: round 1's learner and buffer
+
+
+def test_an_option_is_the_actor_and_loads_with_weights_only(smoke_run):
+    root, _, _ = smoke_run
+    store = open_store(root)
+    key = store.run_refs("smoke").query("stage == 'train'").key.iloc[0]
+    ref = store.ref(key)
+    state = torch.load(root / ref.path, weights_only=True)
+    act = ant_stages.actor_of(state)
+    a = act(np.zeros((5, 30)))
+    assert a.shape == (5, 8) and np.all(np.abs(a) <= 30)
+
+
+def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, monkeypatch):
+    task = load_task(SMOKE)
+    config = {"problem": task.problem(), "seed": 0, "source": 0, "target": 1, "round": 1, "start_sampling": "centre",
+              "learner": {**task.learner.__dict__, "hidden": list(task.learner.hidden), "steps": 400}}
+    spec = JobSpec("train", "cd" * 16, str(tmp_path), config, {"policy": None, "replay": None, "distribution": None},
+                   checkpoint_steps=100)
+    first = execute(spec)
+    assert first.ref is not None, first.error
+    assert not any((tmp_path / "checkpoints").iterdir())  # removed once the output exists
+    uninterrupted, replay_a = read_payload(tmp_path, first.ref), read_payload(tmp_path, first.companions[0])
+
+    real_save, calls = ant_stages.save_checkpoint, []
+
+    def save_then_die(*args):
+        real_save(*args)
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the job dies right after its second checkpoint (≥ 200 steps)
+
+    monkeypatch.setattr(ant_stages, "save_checkpoint", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        ant_stages.train(spec)
+    assert checkpoint_path(spec).exists() and checkpoint_path(spec).with_suffix(".replay.npz").exists()
+    progress = json.loads(ant_stages.progress_path(spec).read_text())
+    assert progress["total"] == 400 and 0 < progress["steps"] < 400  # what the coordinator shows per job
+    monkeypatch.setattr(ant_stages, "save_checkpoint", real_save)
+    second = execute(spec)
+    assert 200 <= second.meta["resumed_from_step"] < 400
+    assert second.meta["samples"] == first.meta["samples"]
+    resumed, replay_b = read_payload(tmp_path, second.ref), read_payload(tmp_path, second.companions[0])
+    for part in ("actor", "critics", "actor_target", "critics_target"):
+        for k, v in uninterrupted[part].items():
+            assert torch.equal(v, resumed[part][k]), (part, k)
+    for k in replay_a:
+        np.testing.assert_array_equal(replay_a[k], replay_b[k])
+
+
+def test_sigkilled_ant_run_resumes_to_the_same_tables(tmp_path):
+    text = SMOKE.read_text().replace("steps = 300", "steps = 1200").replace("rounds = 2", "rounds = 1")
+    task_file = tmp_path / "ant.toml"
+    task_file.write_text(text)
+    ref = run_cli("run", task_file, "--store", tmp_path / "a", "--name", "r", "--checkpoint-steps", "300")
+    assert ref.returncode == 0, ref.stderr
+    store_b = tmp_path / "b"
+    proc = subprocess.Popen(cli("run", task_file, "--store", store_b, "--name", "r", "--checkpoint-steps", "300"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    wait_for(lambda: any((store_b / "checkpoints").glob("*.replay.npz")) if (store_b / "checkpoints").exists()
+             else False, proc)
+    time.sleep(0.5)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    out = run_cli("resume", "r", "--store", store_b)
+    assert out.returncode == 0, out.stderr
+    cols = ["iteration", "samples", "success_rate", "discounted_return", "plan"]
+    a, b = open_store(tmp_path / "a"), open_store(store_b)
+    pd.testing.assert_frame_equal(a.table("evaluations", run="r")[cols], b.table("evaluations", run="r")[cols])
+    pd.testing.assert_frame_equal(a.table("adp", run="r"), b.table("adp", run="r"))
+    trained = b.table("jobs", run="r").query("kind == 'train' and status == 'done'")
+    assert len(trained) == 3 and trained.key.nunique() == 3  # no finished job ran twice
+    assert any("resumed_from_step" in b.meta(k) for k in trained.key)  # the killed job went on from its checkpoint
+
+
+def test_ant_task_errors_name_the_field():
+    base = SMOKE.read_text()
+    cases = {
+        ('maze = "AntMaze"', 'maze = "AntHill"'): "env.maze",
+        ('kind = "td3"', 'kind = "ars"'): "learner.kind",
+        ("steps = 300", "steps = 0"): "learner.steps",
+        ('algorithm = "a-avi"', 'algorithm = "r-avi"'): "algorithm",
+        ("hidden = [32, 32]", "hidden = [32]"): "learner.hidden",
+    }
+    for (old, new), field in cases.items():
+        with pytest.raises(TaskError, match=f"^{field}"):
+            parse_task(base.replace(old, new))
+
+
+def test_gc_replays_keeps_the_newest_buffer_per_edge_and_the_run_stays_done(smoke_run, tmp_path):
+    import shutil
+
+    from avi_orch.scheduler import InlineExecutor
+
+    root, task, _ = smoke_run
+    copy = tmp_path / "store"
+    shutil.copytree(root, copy)
+    store = Store(copy)
+    refs = store.run_refs("smoke")
+    replays = refs[refs.stage == "replay"]
+    stale = store.stale_replays()
+    assert set(stale.key) == set(replays[replays["round"] == 1].key)  # round 2's buffers are the newest
+    store.prune(stale.key)
+    assert all(store.pruned(k) and not (copy / store.ref(k).path).exists() for k in stale.key)
+    jobs_before = len(store.table("jobs", run="smoke"))
+    scheduler = Scheduler(store, "smoke", InlineExecutor)
+    AAVI(task, store, scheduler, echo=lambda s: None).run()  # resuming a finished run: nothing re-runs
+    assert len(store.table("jobs", run="smoke")) == jobs_before
+    for key in replays[replays["round"] == 2].key:
+        assert store.verified(key) is not None

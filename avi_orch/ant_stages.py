@@ -20,7 +20,9 @@ import json
 import os
 import time
 from collections import deque
-from typing import Any
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -30,6 +32,9 @@ from avi_orch.learners.td3 import TD3, Actor, EdgeMDP, TD3Config, TD3Progress, t
 from avi_orch.regions import NONE, RegionSet
 from avi_orch.rollouts import ant_option_rollouts, ant_task_rollouts
 from avi_orch.store import Arrays
+
+if TYPE_CHECKING:
+    from avi_orch.stages import JobSpec
 
 ACTION_BOUND = 30.0
 ACT_DIM = 8
@@ -64,7 +69,7 @@ def new_agent(problem: AntProblem, config: TD3Config, seed: np.random.SeedSequen
     return TD3(problem.obs_dim, ACT_DIM, ACTION_BOUND, config, int(seed.generate_state(1)[0]))
 
 
-def actor_of(learner_state: dict[str, Any]):
+def actor_of(learner_state: dict[str, Any]) -> Callable[[np.ndarray], np.ndarray]:
     """The option's policy: the deterministic actor (clipped), batched over observations."""
     sd = learner_state["actor"]
     hidden = (sd["net.0.weight"].shape[0], sd["net.2.weight"].shape[0])
@@ -82,14 +87,14 @@ def actor_of(learner_state: dict[str, Any]):
 
 # ----------------------------------------------------------------------------- checkpoints and progress
 
-def _paths(spec) -> tuple[Any, Any]:
+def _paths(spec: JobSpec) -> tuple[Path, Path]:
     from avi_orch.stages import checkpoint_path
 
     pt = checkpoint_path(spec)
     return pt, pt.with_suffix(".replay.npz")
 
 
-def save_checkpoint(spec, agent: TD3, progress: TD3Progress) -> None:
+def save_checkpoint(spec: JobSpec, agent: TD3, progress: TD3Progress) -> None:
     """Learner (torch) and buffer (npz), each atomically; the buffer first, both tagged with the step."""
     pt, npz = _paths(spec)
     pt.parent.mkdir(parents=True, exist_ok=True)
@@ -104,7 +109,7 @@ def save_checkpoint(spec, agent: TD3, progress: TD3Progress) -> None:
     os.replace(tmp, pt)
 
 
-def load_checkpoint(spec, agent: TD3) -> TD3Progress | None:
+def load_checkpoint(spec: JobSpec, agent: TD3) -> TD3Progress | None:
     """Resume from the job's checkpoint when both halves exist and belong together; else None."""
     pt, npz = _paths(spec)
     if not (pt.exists() and npz.exists()):
@@ -124,13 +129,11 @@ def load_checkpoint(spec, agent: TD3) -> TD3Progress | None:
     return TD3Progress(tag["steps"], tag["warmup_done"], tag["episodes"], deque(tag["successes"], maxlen=20))
 
 
-def progress_path(spec):
-    from pathlib import Path
-
+def progress_path(spec: JobSpec) -> Path:
     return Path(spec.root) / "progress" / f"{spec.key}.json"
 
 
-def report_progress(spec, record: dict[str, Any]) -> None:
+def report_progress(spec: JobSpec, record: dict[str, Any]) -> None:
     path = progress_path(spec)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
@@ -140,7 +143,7 @@ def report_progress(spec, record: dict[str, Any]) -> None:
 
 # ----------------------------------------------------------------------------- stages
 
-def train(spec) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+def train(spec: JobSpec) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     """Continue TD3 training of one edge's option from D_source for one round (facts §3.4, §4.2)."""
     from avi_orch.stages import StartStates, _load, problem_of
 
@@ -184,13 +187,13 @@ def train(spec) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     return agent.state(), meta, {"replay": Arrays(agent.replay())}
 
 
-def _actors(spec) -> list:
+def _actors(spec: JobSpec) -> list[Callable[[np.ndarray], np.ndarray]]:
     from avi_orch.stages import _load
 
     return [actor_of(_load(spec.root, ref)) for ref in spec.inputs["policies"]]
 
 
-def estimate(spec) -> tuple[Any, dict[str, Any]]:
+def estimate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """P and R of every option from 2n rollouts started in D (facts §4.3): the first n for R, the rest for P."""
     from avi_orch.planning import ADP
     from avi_orch.stages import StartStates, _load, problem_of
@@ -214,7 +217,7 @@ def estimate(spec) -> tuple[Any, dict[str, Any]]:
     return df, {"samples": samples}
 
 
-def collect(spec) -> tuple[Any, dict[str, Any]]:
+def collect(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """Walk the plan and add the observations where options arrive to D (facts §4.6)."""
     from avi_orch.stages import _load, distribution_frame, problem_of
 
@@ -247,7 +250,7 @@ def collect(spec) -> tuple[Any, dict[str, Any]]:
     return df, {"samples": samples, "added": int(sum(len(s) for s in new.values()))}
 
 
-def evaluate(spec) -> tuple[Any, dict[str, Any]]:
+def evaluate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """The hierarchical policy on the final task (≤ horizon + 1 steps, start = region 0's sampler)."""
     from avi_orch.stages import _load, evaluation_frame, option_choice, problem_of
 

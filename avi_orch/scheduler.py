@@ -54,7 +54,14 @@ def init_worker(parent: int) -> None:
 
 
 class InlineExecutor(Executor):
-    """Runs each job in the calling process at submit time (``--workers 0``)."""
+    """Runs each job in the calling process at submit time (``--workers 0``).
+
+    Torch is pinned to one thread here too, as in a worker: the jobs' small batches gain nothing
+    from more, and spare threads spinning against busy cores made a TD3 update 30x slower.
+    """
+
+    def __init__(self) -> None:
+        _pin_torch_threads()
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
         future: Future = Future()

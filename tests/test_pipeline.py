@@ -57,3 +57,13 @@ def test_rerun_skips_finished_jobs_and_same_seed_gives_same_tables(tmp_path, tin
     pd.testing.assert_frame_equal(a.table("evaluations")[cols], b.table("evaluations")[cols])
     pd.testing.assert_frame_equal(a.table("adp").drop(columns="run"), b.table("adp").drop(columns="run"))
     assert set(a.table("catalog")["key"]) == set(b.table("catalog")["key"])
+
+
+def test_inline_executor_pins_torch_to_one_thread():
+    import torch
+
+    from avi_orch.scheduler import InlineExecutor
+
+    torch.set_num_threads(2)
+    InlineExecutor()
+    assert torch.get_num_threads() == 1  # as in a pool worker: spare threads only contend with busy cores

@@ -27,10 +27,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from avi_orch import stages  # a cycle: stages dispatches here; names are looked up at call time
 from avi_orch.envs.ant import MAZES, AntBatch, sample_start
 from avi_orch.learners.td3 import TD3, Actor, EdgeMDP, TD3Config, TD3Progress, train_td3
-from avi_orch.regions import NONE, RegionSet
-from avi_orch.rollouts import ant_option_rollouts, ant_task_rollouts
+from avi_orch.planning import ADP
+from avi_orch.regions import RegionSet
+from avi_orch.rollouts import OptionRollouts, ant_option_rollouts, ant_task_rollouts
 from avi_orch.store import Arrays
 
 if TYPE_CHECKING:
@@ -88,9 +90,7 @@ def actor_of(learner_state: dict[str, Any]) -> Callable[[np.ndarray], np.ndarray
 # ----------------------------------------------------------------------------- checkpoints and progress
 
 def _paths(spec: JobSpec) -> tuple[Path, Path]:
-    from avi_orch.stages import checkpoint_path
-
-    pt = checkpoint_path(spec)
+    pt = stages.checkpoint_path(spec)
     return pt, pt.with_suffix(".replay.npz")
 
 
@@ -145,10 +145,8 @@ def report_progress(spec: JobSpec, record: dict[str, Any]) -> None:
 
 def train(spec: JobSpec) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     """Continue TD3 training of one edge's option from D_source for one round (facts §3.4, §4.2)."""
-    from avi_orch.stages import StartStates, _load, problem_of
-
     cfg = spec.config
-    problem: AntProblem = problem_of(cfg)
+    problem: AntProblem = stages.problem_of(cfg)
     config = td3_config(cfg["learner"])
     agent = new_agent(problem, config, spec.seed)
     first_round = spec.inputs.get("policy") is None
@@ -157,10 +155,11 @@ def train(spec: JobSpec) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     if progress is None:
         progress = TD3Progress()
         if not first_round:  # the learner and its buffer carry over; this job's RNG streams are its own
-            agent.load_state(_load(spec.root, spec.inputs["policy"]), _load(spec.root, spec.inputs["replay"]),
-                             rngs=False)
+            agent.load_state(stages._load(spec.root, spec.inputs["policy"]),
+                             stages._load(spec.root, spec.inputs["replay"]), rngs=False)
     q, t = cfg["source"], cfg["target"]
-    starts = StartStates(problem, _load(spec.root, spec.inputs.get("distribution")), cfg["start_sampling"])
+    starts = stages.StartStates(problem, stages._load(spec.root, spec.inputs.get("distribution")),
+                                cfg["start_sampling"])
     mdp = EdgeMDP(problem.batch, problem.regions, q, t, problem.option_horizon,
                   config.push_penalty if MAZES[problem.maze].block == "push" else 0.0)
     warmup = config.warmup if first_round else 0
@@ -188,30 +187,24 @@ def train(spec: JobSpec) -> tuple[Any, dict[str, Any], dict[str, Any]]:
 
 
 def _actors(spec: JobSpec) -> list[Callable[[np.ndarray], np.ndarray]]:
-    from avi_orch.stages import _load
-
-    return [actor_of(_load(spec.root, ref)) for ref in spec.inputs["policies"]]
+    return [actor_of(stages._load(spec.root, ref)) for ref in spec.inputs["policies"]]
 
 
 def estimate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """P and R of every option from 2n rollouts started in D (facts §4.3): the first n for R, the rest for P."""
-    from avi_orch.planning import ADP
-    from avi_orch.stages import StartStates, _load, problem_of
-
     cfg = spec.config
-    problem: AntProblem = problem_of(cfg)
+    problem: AntProblem = stages.problem_of(cfg)
     rng = np.random.default_rng(spec.seed)
     actors = _actors(spec)
-    starts = StartStates(problem, _load(spec.root, spec.inputs.get("distribution")), cfg["start_sampling"])
+    starts = stages.StartStates(problem, stages._load(spec.root, spec.inputs.get("distribution")),
+                                cfg["start_sampling"])
     adp = ADP.empty(problem.edges)
-    n, k_none, goal, samples = cfg["estimate_rollouts"], len(problem.regions), problem.regions.goal, 0
+    n, samples = cfg["estimate_rollouts"], 0
     for o, (q, _, _) in enumerate(problem.options):
         ro = ant_option_rollouts(problem.batch, problem.regions, q, actors[o], starts.sampler(q)(2 * n, rng),
                                  problem.option_horizon, rng)
         samples += ro.total_steps
-        adp.R[o] = np.where(ro.final_region[:n] == goal, problem.gamma ** (ro.steps[:n] - 1), 0.0).mean()
-        succ = np.where(ro.final_region[n:] == NONE, k_none, ro.final_region[n:])
-        np.add.at(adp.P[o], succ, problem.gamma ** ro.steps[n:] / n)
+        stages.record_estimate(adp, o, ro, n, problem)
     df = adp.to_frame(problem.regions.names)
     df.insert(0, "iteration", spec.round)
     return df, {"samples": samples}
@@ -219,47 +212,25 @@ def estimate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
 
 def collect(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """Walk the plan and add the observations where options arrive to D (facts §4.6)."""
-    from avi_orch.stages import _load, distribution_frame, problem_of
-
-    cfg = spec.config
-    problem: AntProblem = problem_of(cfg)
+    problem: AntProblem = stages.problem_of(spec.config)
     rng = np.random.default_rng(spec.seed)
     actors = _actors(spec)
-    choice = _load(spec.root, spec.inputs["plan"])["option"].to_numpy()
-    names = problem.regions.names
-    option_index = {(q, j): o for o, (q, j, _) in enumerate(problem.options)}
-    visited = {q for q in range(len(names)) if not problem.edges[q]}
-    new: dict[int, np.ndarray] = {}
-    cur, samples, n = problem.regions.initial, 0, cfg["collect_rollouts"]
-    while cur not in visited:
-        j = int(choice[cur])
-        target = problem.edges[cur][j]
-        if cur in new and len(new[cur]):
-            starts = new[cur][rng.integers(len(new[cur]), size=n)]
-        else:
-            starts = problem.default_starts(cur, n, rng)
-        ro = ant_option_rollouts(problem.batch, problem.regions, cur, actors[option_index[(cur, j)]], starts,
-                                 problem.option_horizon, rng)
-        samples += ro.total_steps
-        arrived = ro.final_states[ro.final_region == target]
-        new[target] = np.concatenate([new.get(target, np.empty((0, problem.obs_dim))), arrived])
-        visited.add(cur)
-        cur = target
-    df = distribution_frame(_load(spec.root, spec.inputs.get("distribution")), new, names, spec.round,
-                            problem.obs_dim)
-    return df, {"samples": samples, "added": int(sum(len(s) for s in new.values()))}
+
+    def run_option(o: int, source: int, target: int, starts: np.ndarray) -> OptionRollouts:
+        return ant_option_rollouts(problem.batch, problem.regions, source, actors[o], starts,
+                                   problem.option_horizon, rng)
+
+    return stages.walk_plan(spec, problem, rng, run_option, problem.default_starts, problem.obs_dim)
 
 
 def evaluate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     """The hierarchical policy on the final task (≤ horizon + 1 steps, start = region 0's sampler)."""
-    from avi_orch.stages import _load, evaluation_frame, option_choice, problem_of
-
     cfg = spec.config
-    problem: AntProblem = problem_of(cfg)
+    problem: AntProblem = stages.problem_of(cfg)
     rng = np.random.default_rng(spec.seed)
     actors = _actors(spec)
-    plan_df = _load(spec.root, spec.inputs["plan"])
+    plan_df = stages._load(spec.root, spec.inputs["plan"])
     starts = problem.default_starts(problem.regions.initial, cfg["episodes"], rng)
-    ro = ant_task_rollouts(problem.batch, problem.regions, actors, option_choice(problem, plan_df), starts,
+    ro = ant_task_rollouts(problem.batch, problem.regions, actors, stages.option_choice(problem, plan_df), starts,
                            problem.horizon, rng)
-    return evaluation_frame(spec, problem, plan_df, ro), {"samples": 0}
+    return stages.evaluation_frame(spec, problem, plan_df, ro), {"samples": 0}

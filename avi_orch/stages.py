@@ -12,6 +12,7 @@ import json
 import os
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -36,7 +37,7 @@ from avi_orch.ravi import (
     robust_value_iteration,
 )
 from avi_orch.regions import NONE, RegionSet
-from avi_orch.rollouts import TaskRollouts, option_rollouts, task_rollouts
+from avi_orch.rollouts import OptionRollouts, TaskRollouts, option_rollouts, task_rollouts
 from avi_orch.store import ArtifactRef, artifact_key, read_payload, write_payload
 
 ACTION_SCALE = np.array([1.0, np.pi / 2])
@@ -253,21 +254,25 @@ def estimate(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     policies = _policies(spec)
     starts = StartStates(problem, _load(spec.root, spec.inputs.get("distribution")), cfg["start_sampling"])
     adp = ADP.empty(problem.edges)
-    n, k_none, samples = cfg["estimate_rollouts"], len(problem.regions), 0
-    goal = problem.regions.goal
+    n, samples = cfg["estimate_rollouts"], 0
     for o, (q, _, t) in enumerate(problem.options):
         pol = policies[o]
         ro = option_rollouts(problem.geometry, problem.regions, q, problem.regions.regions[t].centre, pol,
                              pol.theta[None], starts.sampler(q)(2 * n, rng), problem.option_horizon)
         samples += ro.total_steps
-        weight = problem.gamma ** ro.steps
-        # first n rollouts estimate R (reward 1 on entering the global goal), the next n estimate P
-        adp.R[o] = np.where(ro.final_region[:n] == goal, problem.gamma ** (ro.steps[:n] - 1), 0.0).mean()
-        succ = np.where(ro.final_region[n:] == NONE, k_none, ro.final_region[n:])
-        np.add.at(adp.P[o], succ, weight[n:] / n)
+        record_estimate(adp, o, ro, n, problem)
     df = adp.to_frame(problem.regions.names)
     df.insert(0, "iteration", spec.round)
     return df, {"samples": samples}
+
+
+def record_estimate(adp: ADP, o: int, ro: OptionRollouts, n: int, problem: Any) -> None:
+    """Option o's row of the ADP from 2n rollouts: the first n estimate R (reward 1 on entering the
+    global goal), the next n the discounted successor probabilities P (facts §4.3)."""
+    gamma, goal = problem.gamma, problem.regions.goal
+    adp.R[o] = np.where(ro.final_region[:n] == goal, gamma ** (ro.steps[:n] - 1), 0.0).mean()
+    succ = np.where(ro.final_region[n:] == NONE, len(problem.regions), ro.final_region[n:])
+    np.add.at(adp.P[o], succ, gamma ** ro.steps[n:] / n)
 
 
 def estimate_bounds(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
@@ -367,8 +372,23 @@ def collect(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     problem = problem_of(cfg)
     rng = np.random.default_rng(spec.seed)
     policies = _policies(spec)
+
+    def run_option(o: int, source: int, target: int, starts: np.ndarray) -> OptionRollouts:
+        pol = policies[o]
+        return option_rollouts(problem.geometry, problem.regions, source, problem.regions.regions[target].centre,
+                               pol, pol.theta[None], starts, problem.option_horizon)
+
+    return walk_plan(spec, problem, rng, run_option, problem.regions.sample_centre, 2)
+
+
+def walk_plan(spec: JobSpec, problem: Any, rng: np.random.Generator,
+              run_option: Callable[[int, int, int, np.ndarray], OptionRollouts],
+              initial_starts: Callable[[int, int, np.random.Generator], np.ndarray],
+              dim: int) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """The plan walk (facts §4.6): from the initial region, run each planned option from the states
+    the previous one arrived at, and add the arrivals to D; ``run_option(o, source, target, starts)``."""
+    n = spec.config["collect_rollouts"]
     choice = _load(spec.root, spec.inputs["plan"])["option"].to_numpy()
-    old = _load(spec.root, spec.inputs.get("distribution"))
     names = problem.regions.names
     option_index = {(q, j): o for o, (q, j, _) in enumerate(problem.options)}
     visited = {q for q in range(len(names)) if not problem.edges[q]}
@@ -377,19 +397,17 @@ def collect(spec: JobSpec) -> tuple[Any, dict[str, Any]]:
     while cur not in visited:
         j = int(choice[cur])
         target = problem.edges[cur][j]
-        pol = policies[option_index[(cur, j)]]
         if cur in new and len(new[cur]):
-            starts = new[cur][rng.integers(len(new[cur]), size=cfg["collect_rollouts"])]
+            starts = new[cur][rng.integers(len(new[cur]), size=n)]
         else:
-            starts = problem.regions.sample_centre(cur, cfg["collect_rollouts"], rng)
-        ro = option_rollouts(problem.geometry, problem.regions, cur, problem.regions.regions[target].centre,
-                             pol, pol.theta[None], starts, problem.option_horizon)
+            starts = initial_starts(cur, n, rng)
+        ro = run_option(option_index[(cur, j)], cur, target, starts)
         samples += ro.total_steps
         arrived = ro.final_states[ro.final_region == target]
-        new[target] = np.concatenate([new.get(target, np.empty((0, 2))), arrived])
+        new[target] = np.concatenate([new.get(target, np.empty((0, dim))), arrived])
         visited.add(cur)
         cur = target
-    df = distribution_frame(old, new, names, spec.round, 2)
+    df = distribution_frame(_load(spec.root, spec.inputs.get("distribution")), new, names, spec.round, dim)
     return df, {"samples": samples, "added": int(sum(len(s) for s in new.values()))}
 
 

@@ -29,6 +29,7 @@ import json
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -248,9 +249,12 @@ class EdgeMDP:
     max_steps: int
     push_penalty: float = 0.0  # AntPush only
 
+    @cached_property
+    def target_centre(self) -> np.ndarray:
+        return self.regions.regions[self.target].centre
+
     def reward(self, obs: np.ndarray) -> float:
-        xy = obs[:2]
-        r = -float(np.linalg.norm(xy - self.regions.regions[self.target].centre))
+        r = -float(np.linalg.norm(obs[:2] - self.target_centre))
         if self.push_penalty and obs[16] > 0.01:  # the block pushed north jams the exit
             r -= self.push_penalty
         return r

@@ -1,4 +1,8 @@
-"""The ``avi-orch`` command line (click)."""
+"""The ``avi-orch`` command line (click): parses options, calls ``avi_orch.runs`` and prints.
+
+Every error a user can cause is one line on stderr, ``avi-orch: error: <field or command>: ...``,
+with exit status 2 for bad input and 1 for a run whose job kept failing; Ctrl-C exits 130.
+"""
 
 from __future__ import annotations
 
@@ -7,135 +11,88 @@ import json
 import signal
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 import click
 
-from avi_orch.pipeline import (
-    AAVI,
+from avi_orch.config import check_number
+from avi_orch.families import FAMILIES
+from avi_orch.progress import setup_logging
+from avi_orch.reports import bound_report, evaluation_summary, format_table
+from avi_orch.runs import (
     RunError,
-    default_run_name,
-    final_options,
-    fit_options,
-    prepare_run,
-    progress_printer,
-    run_lock,
+    RunFailed,
+    RunRequest,
+    execute_run,
+    prunable_kinds,
     run_status,
     run_sweep,
 )
-from avi_orch.reports import bound_report, evaluation_summary, format_table
-from avi_orch.scheduler import (
-    DaskExecutor,
-    InlineExecutor,
-    JobFailed,
-    Scheduler,
-    default_workers,
-    process_pool,
-    terminate_workers,
-)
-from avi_orch.store import Store, StoreError, open_store
-from avi_orch.task import TaskError, apply_overrides, load_task, parse_task
+from avi_orch.scheduler import default_workers, process_pool, terminate_workers
+from avi_orch.store import StoreError
+from avi_orch.tables import TABLES, ResultStore, open_store, table
+from avi_orch.task import Task, TaskError, apply_overrides, load_task, parse_task, task_from_dict
 
 store_option = click.option("--store", "store_path", default="artifacts", show_default=True,
                             type=click.Path(file_okay=False), help="Artifact store folder.")
 
 
-def _fail(message: str) -> None:
+def _fail(message: str, code: int = 2) -> NoReturn:
     click.echo(f"avi-orch: error: {message}", err=True)
-    sys.exit(2)
+    sys.exit(code)
 
 
 @click.group()
 @click.version_option(package_name="avi-orch")
-def main() -> None:
+@click.option("-v", "--verbose", is_flag=True, help="Show diagnostics (logging at DEBUG level).")
+def main(verbose: bool) -> None:
     """Hierarchical RL by Abstract Value Iteration, with a job orchestrator and an artifact store."""
+    setup_logging(verbose)
 
 
 def _terminate(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
-def _execute(task_text: str, origin: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
-             force: bool, job_timeout: float | None = None, checkpoint_every: int = 50, max_attempts: int = 3,
-             options_from: str | None = None, algorithm: str | None = None,
-             dask_address: str | None = None, checkpoint_steps: int = 10_000) -> None:
-    """Run a task (A-AVI or R-AVI from scratch, or a transfer from another run's options) to completion."""
+def _execute(req: RunRequest, seed: int | None = None, algorithm: str | None = None) -> None:
+    """Run a request to completion and print its evaluations (and R-AVI's certificate)."""
     try:
-        task = parse_task(task_text, origin)
+        if seed is not None:
+            req.task = dataclasses.replace(req.task, seed=check_number(seed, "--seed", {"ge": 0}, whole=True))
+        if algorithm is not None:
+            supported = FAMILIES.get(req.task.family).algorithms
+            if algorithm not in supported:
+                raise TaskError(f"--algorithm: {req.task.family} tasks support {', '.join(supported)} only; "
+                                f"use --algorithm {supported[0]}")
+            req.task = dataclasses.replace(req.task, algorithm=algorithm)
     except TaskError as exc:
         _fail(str(exc))
-    if seed is not None:
-        task = dataclasses.replace(task, seed=seed)
-    if algorithm is not None:
-        if task.maze and algorithm == "r-avi":
-            _fail("--algorithm: the ant mazes support a-avi only (R-AVI's bounds are for the rooms); "
-                  "use --algorithm a-avi")
-        task = dataclasses.replace(task, algorithm=algorithm)
-    store = Store(store_path)
-    store.clean_tmp()
-    policies: list[str] | None = None
-    distribution = None
-    if options_from is not None:
-        try:
-            available, distribution, source = final_options(store, options_from)
-            task, policies = fit_options(task, source, available, options_from, click.echo)
-        except RunError as exc:
-            _fail(str(exc))
-    run = name or (f"{task.name}-from-{options_from}" if options_from else default_run_name(task))
-    n_workers = default_workers() if workers is None else workers
-    if dask_address:
-        factory = lambda: DaskExecutor(dask_address)  # noqa: E731
-    elif n_workers == 0:
-        factory = InlineExecutor
-    else:
-        factory = lambda: process_pool(n_workers)  # noqa: E731
+    req.store.clean_tmp()
+    req.tty = sys.stdout.isatty()
     signal.signal(signal.SIGTERM, _terminate)
-    origin_note = json.dumps({"run": options_from, "algorithm": task.algorithm}) if options_from else None
     try:
-        with run_lock(store, run):
-            offset = prepare_run(store, task, run, force, origin_note)
-            what = (f"transfer from {options_from} with {task.algorithm}" if options_from
-                    else f"{task.algorithm}, {task.avi.rounds} rounds")
-            click.echo(f"run {run}: task {task.name}, seed {task.seed}, {sum(map(len, task.edges))} options, "
-                       f"{what}, {('dask ' + dask_address) if dask_address else (n_workers or 'inline')} "
-                       f"workers, store {store.root}"
-                       + (" (resuming)" if offset else ""))
-            scheduler = Scheduler(store, run, factory, clock_offset=offset,
-                                  on_event=progress_printer(click.echo, sys.stdout.isatty()),
-                                  job_timeout=job_timeout, checkpoint_every=checkpoint_every,
-                                  checkpoint_steps=checkpoint_steps,
-                                  max_attempts=max_attempts)
-            pipeline = AAVI(task, store, scheduler, click.echo)
-            try:
-                if options_from and task.algorithm == "r-avi":
-                    assert policies is not None
-                    table = pipeline.plan_only(policies, distribution)
-                else:
-                    table = pipeline.run(policies, distribution)
-            except KeyboardInterrupt:
-                scheduler.close(cancel=True)
-                store.set_status(run, "interrupted")
-                click.echo(f"\ninterrupted; resume with: avi-orch resume {run} --store {store.root}", err=True)
-                sys.exit(130)
-            except JobFailed as exc:
-                scheduler.close(cancel=True)
-                store.set_status(run, "failed")
-                click.echo(exc.error, err=True)
-                _fail(str(exc))
-            scheduler.close()
-            store.set_status(run, "done")
-    except (RunError, StoreError) as exc:
+        run, evaluations = execute_run(req, click.echo)
+    except KeyboardInterrupt:
+        name = req.name or "RUN"
+        click.echo(f"\ninterrupted; resume with: avi-orch resume {name} --store {req.store.root}", err=True)
+        sys.exit(130)
+    except RunFailed as exc:
+        click.echo(exc.detail, err=True)
+        _fail(str(exc), 1)
+    except (RunError, StoreError, TaskError) as exc:
         _fail(str(exc))
     click.echo("")
-    if task.algorithm == "r-avi":
-        plans = store.table("plans", run=run)
-        click.echo(bound_report(plans[plans.iteration == plans.iteration.max()], task.regions.names[task.initial]))
+    if req.task.algorithm == "r-avi":
+        plans = table(req.store, "plans", run=run)
+        click.echo(bound_report(plans[plans.iteration == plans.iteration.max()],
+                                req.task.regions.names[req.task.initial]))
         click.echo("")
-    click.echo(format_table(evaluation_summary(table)))
+    click.echo(format_table(evaluation_summary(evaluations)))
 
 
 def _execution_options(f):
     f = click.option("--workers", type=int, help="Worker processes (default: one per core; 0 runs jobs inline).")(f)
-    f = click.option("--dask", "dask_address", metavar="ADDRESS",
+    f = click.option("--dask", "dask", metavar="ADDRESS",
                      help="Run the jobs on this Dask scheduler (e.g. tcp://10.0.0.5:8786) instead of a local pool; "
                           "the store must be on a filesystem all Dask workers share.")(f)
     f = click.option("--job-timeout", type=float, help="Seconds after which a running job is killed and retried.")(f)
@@ -148,6 +105,20 @@ def _execution_options(f):
     return f
 
 
+def _store(path: str, create: bool = False) -> ResultStore:
+    try:
+        return open_store(path, create=create)
+    except StoreError as exc:
+        _fail(str(exc))
+
+
+def _task(task_file: str) -> Task:
+    try:
+        return load_task(task_file)
+    except TaskError as exc:
+        _fail(str(exc))
+
+
 @main.command()
 @click.argument("task_file", type=click.Path(dir_okay=False))
 @store_option
@@ -155,36 +126,29 @@ def _execution_options(f):
 @click.option("--seed", type=int, help="Override the task's seed.")
 @click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
 @_execution_options
-def run(task_file: str, store_path: str, name: str | None, workers: int | None, seed: int | None,
-        force: bool, job_timeout: float | None, checkpoint_every: int, checkpoint_steps: int, max_attempts: int,
-        dask_address: str | None) -> None:
+def run(task_file: str, store_path: str, name: str | None, seed: int | None, force: bool, **execution: object) -> None:
     """Run TASK_FILE with A-AVI (running it again resumes)."""
-    try:
-        load_task(task_file)
-    except TaskError as exc:
-        _fail(str(exc))
-    _execute(Path(task_file).read_text(), task_file, store_path, name, workers, seed, force, job_timeout,
-             checkpoint_every, max_attempts, dask_address=dask_address, checkpoint_steps=checkpoint_steps)
+    task = _task(task_file)
+    _execute(RunRequest(task, _store(store_path, create=True), name, force=force, **execution), seed)
 
 
 @main.command()
 @click.argument("run_name")
 @store_option
 @_execution_options
-def resume(run_name: str, store_path: str, workers: int | None, job_timeout: float | None, checkpoint_every: int,
-           checkpoint_steps: int, max_attempts: int, dask_address: str | None) -> None:
+def resume(run_name: str, store_path: str, **execution: object) -> None:
     """Resume RUN_NAME from the task stored with it."""
-    try:
-        store = open_store(store_path)
-    except StoreError as exc:
-        _fail(str(exc))
+    store = _store(store_path)
     info = store.run_info(run_name)
     if info is None:
         _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
+    try:
+        task = parse_task(info["task"], f"{run_name}/task.toml")
+    except TaskError as exc:
+        _fail(f"run {run_name!r}: its stored task no longer parses ({exc})")
     origin = json.loads(info["options_from"]) if info["options_from"] else {}
-    _execute(info["task"], f"{run_name}/task.toml", store_path, run_name, workers, info["seed"], False,
-             job_timeout, checkpoint_every, max_attempts, origin.get("run"), origin.get("algorithm"), dask_address,
-             checkpoint_steps)
+    _execute(RunRequest(task, store, run_name, options_from=origin.get("run"), **execution), info["seed"],
+             origin.get("algorithm"))
 
 
 @main.command()
@@ -198,16 +162,11 @@ def resume(run_name: str, store_path: str, workers: int | None, job_timeout: flo
 @click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
 @_execution_options
 def plan(task_file: str, options_from: str, store_path: str, name: str | None, algorithm: str, force: bool,
-         workers: int | None, job_timeout: float | None, checkpoint_every: int, checkpoint_steps: int,
-         max_attempts: int, dask_address: str | None) -> None:
+         **execution: object) -> None:
     """Re-plan TASK_FILE with the options learned by another run."""
-    try:
-        load_task(task_file)
-        open_store(store_path)
-    except (TaskError, StoreError) as exc:
-        _fail(str(exc))
-    _execute(Path(task_file).read_text(), task_file, store_path, name, workers, None, force, job_timeout,
-             checkpoint_every, max_attempts, options_from, algorithm, dask_address, checkpoint_steps)
+    task = _task(task_file)
+    _execute(RunRequest(task, _store(store_path), name, force=force, options_from=options_from, **execution),
+             algorithm=algorithm)
 
 
 @main.command()
@@ -216,11 +175,9 @@ def plan(task_file: str, options_from: str, store_path: str, name: str | None, a
 def status(run_name: str, store_path: str) -> None:
     """Rounds done and jobs done, running, failed and pending for RUN_NAME."""
     try:
-        store = open_store(store_path)
-        report = run_status(store, run_name)
+        click.echo(run_status(_store(store_path), run_name))
     except (StoreError, RunError) as exc:
         _fail(str(exc))
-    click.echo(report)
 
 
 @main.command()
@@ -231,12 +188,9 @@ def status(run_name: str, store_path: str) -> None:
                    "(their jobs stay done; only re-running an earlier round would need them).")
 def gc(store_path: str, yes: bool, replays: bool) -> None:
     """Remove artifacts that no run references (a dry run unless --yes)."""
-    try:
-        store = open_store(store_path)
-    except StoreError as exc:
-        _fail(str(exc))
+    store = _store(store_path)
     orphans = store.unreferenced()
-    stale = store.stale_replays() if replays else orphans.iloc[:0]
+    stale = store.superseded(prunable_kinds()) if replays else orphans.iloc[:0]
     for row in [*orphans.itertuples(), *stale.itertuples()]:
         click.echo(f"{row.kind:12} {row.key}  {row.bytes:>10,} B  {row.path}")
     total = int(orphans["bytes"].sum() + stale["bytes"].sum())
@@ -255,7 +209,7 @@ def gc(store_path: str, yes: bool, replays: bool) -> None:
 @click.argument("run_name", required=False)
 @store_option
 @click.option("--table", "table_name", default="evaluations", show_default=True,
-              type=click.Choice(list(Store.TABLES)), help="Which table.")
+              type=click.Choice(list(TABLES)), help="Which table.")
 @click.option("--task", "task_name", help="Only runs of this task.")
 @click.option("--iteration", type=int, help="Only this round.")
 @click.option("--format", "fmt", default="table", show_default=True, type=click.Choice(["table", "csv", "json"]))
@@ -290,7 +244,7 @@ def export(run_name: str, store_path: str, to_dir: str) -> None:
             _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
         out = Path(to_dir)
         out.mkdir(parents=True, exist_ok=True)
-        for name in Store.TABLES:
+        for name in TABLES:
             df = store.table(name, run=run_name) if name != "runs" else store.table("runs")
             if name == "runs":
                 df = df[df.run == run_name]
@@ -362,19 +316,16 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
         seed_list = _seeds(seeds)
     except ValueError:
         _fail(f"--seeds {seeds!r}: give seeds like 0-9 or 0,3,5")
-    try:
-        text = apply_overrides(Path(task_file).read_text(), list(overrides)) if overrides \
-            else Path(task_file).read_text()
-        base = parse_task(text, task_file)
+    base = _task(task_file)
+    try:  # tasks as data: the overrides and each seed change the parsed document, never the text
+        document = apply_overrides(base.document, list(overrides))
+        suffix = "".join(f"-{o.split('=')[0].split('.')[-1]}{o.split('=', 1)[1]}" for o in overrides)
+        tasks = []
+        for seed in seed_list:
+            task = task_from_dict(document | {"seed": seed}, f"{task_file} (seed {seed})")
+            tasks.append((f"{task.name}{suffix}-seed{seed}", task))
     except TaskError as exc:
         _fail(str(exc))
-    suffix = "".join(f"-{o.split('=')[0].split('.')[-1]}{o.split('=', 1)[1]}" for o in overrides)
-    tasks = []
-    for seed in seed_list:
-        seeded = text.replace(f"seed = {base.seed}\n", f"seed = {seed}\n", 1) if f"seed = {base.seed}\n" in text \
-            else f"seed = {seed}\n" + text
-        task = parse_task(seeded, task_file)
-        tasks.append((f"{task.name}{suffix}-seed{seed}", task))
     n_workers = default_workers() if workers is None else workers
     executor = process_pool(n_workers)
     click.echo(f"sweep: {len(tasks)} runs of {base.name} on {n_workers} workers, store {store_path}")

@@ -6,6 +6,7 @@ figure shows can be checked against the store's tables.
 
 from __future__ import annotations
 
+import importlib
 import textwrap
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ import pandas as pd
 from matplotlib.patches import FancyArrowPatch, Rectangle
 
 from avi_orch.store import Store
+from avi_orch.tables import table
 
 X_LABELS = {"samples": "environment samples (steps)", "minutes": "wall time (minutes)"}
 Y_COLUMNS = {"success": ("success_rate", "success rate"), "return": ("discounted_return", "discounted return")}
@@ -29,12 +31,12 @@ def curve_data(store: Store, runs: list[str], x: str = "samples", y: str = "succ
 
     A point (0, 0) is prepended to every curve, as in the paper's figures.
     """
-    ev = store.table("evaluations")
+    ev = table(store, "evaluations")
     ev = ev[ev.run.isin(runs)]
     missing = sorted(set(runs) - set(ev.run))
     if missing:
         raise ValueError(f"no evaluations for run(s) {', '.join(missing)}; see 'avi-orch runs'")
-    tasks = store.table("runs").set_index("run")["task"]
+    tasks = table(store, "runs").set_index("run")["task"]
     ev = ev.assign(task=ev.run.map(tasks), minutes=ev.wall_seconds / 60.0)
     ycol = Y_COLUMNS[y][0]
     rows = []
@@ -78,10 +80,12 @@ def _short(name: str) -> str:
 
 def show_map(store: Store, run: str, out: str | Path, iteration: int | None = None, trajectories: int = 5,
              seed: int = 0) -> dict[str, Any]:
-    """The rooms layout with regions, edges, the plan (with P̂), sampled trajectories and D."""
-    from avi_orch.learners.policy import MLPPolicy
-    from avi_orch.rollouts import task_rollouts
-    from avi_orch.stages import Problem, option_name
+    """The environment (drawn by its family) with regions, edges, the plan (with P̂), sampled
+    trajectories of the hierarchical policy and the start states D, for one round of a run."""
+    from avi_orch.families import FAMILIES
+    from avi_orch.graph import option_name
+    from avi_orch.learners import LEARNERS
+    from avi_orch.stages.common import option_choice
     from avi_orch.task import parse_task
 
     info = store.run_info(run)
@@ -89,43 +93,21 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
         raise ValueError(f"no run named {run!r}; see 'avi-orch runs'")
     task = parse_task(info["task"], f"{run}/task.toml")
     refs = store.run_refs(run)
-    plans = store.table("plans", run=run)
+    plans = table(store, "plans", run=run)
     if plans.empty:
         raise ValueError(f"run {run!r} has no plan yet")
     iteration = int(plans.iteration.max()) if iteration is None else iteration
     plan = plans[plans.iteration == iteration]
     if plan.empty:
         raise ValueError(f"run {run!r} has no round {iteration}; rounds are 1..{int(plans.iteration.max())}")
-    adp = store.table("adp", run=run)
+    adp = table(store, "adp", run=run)
     adp = adp[adp.iteration == iteration]
-    if task.maze:  # an ant maze: the top-down map with the plan and D's torso positions (no trajectories)
-        dist = refs[(refs.stage == "collect") & (refs["round"] == iteration)]
-        d = store.read(dist.key.iloc[0]) if len(dist) else None
-        on_plan = plan[plan.on_plan & (plan.target != "")]
-        plan_edges = []
-        for region, target in zip(on_plan.region, on_plan.target, strict=True):
-            row = adp[(adp.source == region) & (adp.target == target) & (adp.successor == target)]
-            plan_edges.append((region, target, f"P̂ {row.probability.sum():.2f}"))
-        ant_map(task.maze, out, plan_edges, None if d is None else d[["s0", "s1"]].to_numpy())
-        return {"iteration": iteration, "plan_edges": plan_edges, "distribution_points": 0 if d is None else len(d),
-                "trajectories": 0}
-    # the options the run used in that round (a transfer run reuses round-0 "option" refs)
-    problem = Problem(task.problem())
+    family = FAMILIES.get(task.family)
+    background = importlib.import_module(family.map_module)
+    problem = family.problem(task.problem())
     names = problem.regions.names
-    opts = refs[refs.stage.isin(["train", "option"]) & refs["round"].isin([iteration, 0])].set_index("edge")["key"]
-    layout = task.layout
     fig, ax = plt.subplots(figsize=(7.5, 7.5))
-    h, w = layout.extent
-    ax.add_patch(Rectangle((0, 0), h, w, color="0.35"))
-    p, r = layout.partition, layout.room_size
-    for a in range(layout.rows):
-        for b in range(layout.cols):
-            ax.add_patch(Rectangle((p * a, p * b), r, r, color="white"))
-    for door in layout.doors:
-        (l0, h0), (l1, h1) = layout.door_rectangle(door)
-        ax.add_patch(Rectangle((l0, l1), h0 - l0, h1 - l1, color="white"))
-    for (l0, l1), (h0, h1) in layout.obstacles:
-        ax.add_patch(Rectangle((l0, l1), h0 - l0, h1 - l1, color="black", label="obstacle"))
+    (x0, x1), (y0, y1) = background.draw_background(ax, task.env)
     for i, reg in enumerate(problem.regions.regions):
         colour = "tab:green" if i == problem.regions.initial else "tab:red" if i == problem.regions.goal else \
             "tab:blue"
@@ -164,25 +146,25 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
             ax.text(mid[0], mid[1], label, fontsize=7, color="tab:orange", ha="center",
                     bbox={"facecolor": "white", "alpha": 0.8, "pad": 0.5, "lw": 0})
             plan_edges.append((names[q], chosen, label))
+    # the options the run used in that round (a transfer run reuses round-0 "option" refs)
+    opts = refs[refs.stage.isin(["train", "option"]) & refs["round"].isin([iteration, 0])].set_index("edge")["key"]
     drawn = 0
     if trajectories and all(option_name(names, q, t) in opts.index for q, _, t in problem.options):
-        policies = [MLPPolicy.from_state_dict(store.read(opts[option_name(names, q, t)]))
-                    for q, _, t in problem.options]
-        index = {(q, j): o for o, (q, j, _) in enumerate(problem.options)}
-        choice = np.array([index.get((q, int(j)), -1) for q, j in enumerate(plan.option)])
+        learner = LEARNERS.get(task.learner_kind)
+        actors = [learner.actor(store.read(opts[option_name(names, q, t)]), problem) for q, _, t in problem.options]
         rng = np.random.default_rng(seed)
-        starts = problem.regions.sample_centre(problem.regions.initial, trajectories, rng)
-        ro = task_rollouts(problem.geometry, problem.regions, policies, choice, starts, problem.horizon, record=True)
+        starts = problem.initial_starts(problem.regions.initial, trajectories, rng)
+        ro = problem.task_rollouts(actors, option_choice(problem, plan), starts, rng, record=True)
         for k in range(trajectories):
             path = ro.trajectories[: ro.steps[k] + 1, k]
             ax.plot(path[:, 0], path[:, 1], lw=0.9, color="tab:cyan", alpha=0.9,
                     label="hierarchical policy" if k == 0 else None)
             drawn += 1
-    ev = store.table("evaluations", run=run)
+    ev = table(store, "evaluations", run=run)
     ev = ev[ev.iteration == iteration]
     success = f", success {ev.success_rate.iloc[0]:.2f}" if len(ev) else ""
-    ax.set_xlim(-0.5, h + 0.5)
-    ax.set_ylim(-0.5, w + 0.5)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.set_xlabel("s0")
     ax.set_ylabel("s1")
@@ -196,54 +178,3 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
     plt.close(fig)
     return {"iteration": iteration, "plan_edges": plan_edges, "distribution_points": n_points,
             "trajectories": drawn}
-
-
-def ant_map(maze: str, out: str | Path, plan_edges: list[tuple[str, str, str]] | None = None,
-            points: np.ndarray | None = None) -> dict[str, Any]:
-    """A top-down map of an ant maze and its regions, drawn from the layout (needs no OpenGL).
-
-    ``plan_edges`` (source, target, label) are drawn in orange; ``points`` are torso xy of D.
-    """
-    from avi_orch.envs.ant import ANT_EDGES, ANT_REGIONS, MAZES, SCALING, cell_centres
-
-    spec = MAZES[maze]
-    fig, ax = plt.subplots(figsize=(6, 6))
-    half = SCALING / 2
-    counts = {"wall": 0, "chasm": 0, "block": 0}
-    for (i, j), (x, y) in cell_centres(spec).items():
-        v = spec.structure[i][j]
-        style = {1: ("0.35", "wall"), -1: ("black", "chasm"), "M": ("tab:orange", "block")}.get(v)
-        if style:
-            ax.add_patch(Rectangle((x - half, y - half), SCALING, SCALING, color=style[0]))
-            counts[style[1]] += 1
-    regions = ANT_REGIONS[maze]
-    for k, r in enumerate(regions):
-        colour = "tab:green" if k == 0 else "tab:red" if k == len(regions) - 1 else "tab:blue"
-        ax.add_patch(Rectangle(r.low, r.high[0] - r.low[0], r.high[1] - r.low[1], color=colour, alpha=0.6))
-        ax.text(r.centre[0], r.centre[1] + 1.2, r.name, ha="center", fontsize=8, color=colour)
-    for q, targets in enumerate(ANT_EDGES[maze]):
-        for t in targets:
-            ax.add_patch(FancyArrowPatch(regions[q].centre, regions[t].centre, arrowstyle="-|>", mutation_scale=10,
-                                         color="0.5", lw=0.8, shrinkA=4, shrinkB=4))
-    by_name = {r.name: r for r in regions}
-    for source, target, label in plan_edges or []:
-        a, b = by_name[source].centre, by_name[target].centre
-        ax.add_patch(FancyArrowPatch(a, b, arrowstyle="-|>", mutation_scale=14, color="tab:orange", lw=2.5,
-                                     shrinkA=4, shrinkB=4))
-        ax.text(*(a + b) / 2, label, fontsize=7, color="tab:orange", ha="center",
-                bbox={"facecolor": "white", "alpha": 0.8, "pad": 0.5, "lw": 0})
-    if points is not None and len(points):
-        ax.scatter(points[:, 0], points[:, 1], s=2, color="tab:purple", alpha=0.5, label=f"D ({len(points)})")
-        ax.legend(loc="upper right", fontsize=7)
-    xs = [c[0] for c in cell_centres(spec).values()]
-    ys = [c[1] for c in cell_centres(spec).values()]
-    ax.set_xlim(min(xs) - half, max(xs) + half)
-    ax.set_ylim(min(ys) - half, max(ys) + half)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (torso)")
-    ax.set_ylabel("y (torso)")
-    ax.set_title(f"{maze}: walls grey, chasm black, movable block orange\ngreen: initial, red: goal", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return counts

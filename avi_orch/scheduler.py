@@ -12,10 +12,10 @@ how a resumed run skips finished work and how a run reuses another's options.
 from __future__ import annotations
 
 import json
+import logging
 import multiprocessing as mp
 import os
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -24,9 +24,11 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
-from avi_orch.stages import JobResult, JobSpec, execute
+from avi_orch.keys import companion_identity
+from avi_orch.stages import STAGES, JobResult, JobSpec, execute
 from avi_orch.store import PRUNED, ArtifactRef, Store, StoreError
 
+log = logging.getLogger("avi_orch")
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
                "VECLIB_MAXIMUM_THREADS")
 
@@ -172,6 +174,15 @@ class Scheduler:
     def wall(self) -> float:
         return time.time() - self.t0
 
+    def wall_of(self, key: str) -> float:
+        """The run's wall clock when the artifact ``key`` was first made or found (from the store)."""
+        return self.store.ref_wall(self.run, key)
+
+    def code_of(self, spec: JobSpec) -> dict[str, str]:
+        """What the catalog records about a job's identity and code (``status`` compares the code)."""
+        return {"stage": spec.kind, "identity": spec.identity, "family": spec.family, "learner": spec.learner,
+                "code": STAGES[spec.kind].fingerprint(spec.family, spec.learner)}
+
     def _executor(self) -> Executor:
         if self.executor is None:
             self.executor = self.executor_factory()
@@ -200,10 +211,12 @@ class Scheduler:
     def _commit(self, spec: JobSpec, result: JobResult) -> None:
         assert result.ref is not None
         parents = [ref.key for ref in _input_refs(spec)]
+        code = self.code_of(spec)
         for ref in result.companions:  # committed first: a committed job implies its companions
-            self.store.commit(ref, parents, spec.config | {"stage": spec.kind, "companion_of": spec.key}, {})
+            self.store.commit(ref, parents, spec.config | code | {
+                "companion_of": spec.key, "identity": companion_identity(spec.identity, ref.kind)}, {})
             self.store.add_ref(self.run, ref.key, ref.kind, spec.edge, spec.round, self.wall())
-        self.store.commit(result.ref, parents, spec.config | {"stage": spec.kind}, result.meta)
+        self.store.commit(result.ref, parents, spec.config | code, result.meta)
         self._record(spec, result, "done")
         self.store.add_ref(self.run, spec.key, spec.kind, spec.edge, spec.round, self.wall())
 
@@ -291,7 +304,7 @@ class Scheduler:
     def _poll_progress(self, running: Iterable[JobSpec], done: int, total: int) -> None:
         """Report what running jobs wrote to ``progress/<key>.json`` (steps done, recent success)."""
         for spec in running:
-            path = self.store.root / "progress" / f"{spec.key}.json"
+            path = spec.progress_file
             try:
                 text = path.read_text()
             except OSError:
@@ -326,8 +339,8 @@ class Scheduler:
         if self.executor is not None:
             self.executor.shutdown(wait=True, cancel_futures=True)
             self.executor = None
-        print(f"avi-orch: {', '.join(f'{c.kind} {c.edge}'.strip() for c in culprits)}: {error}; "
-              "rebuilding the process pool", file=sys.stderr)
+        log.warning("%s: %s; rebuilding the process pool", ", ".join(f"{c.kind} {c.edge}".strip() for c in culprits),
+                    error)
         for spec in culprits:
             self._record(spec, None, "failed", error, started.pop(spec.key, None))
             self._retry(spec, error, futures)

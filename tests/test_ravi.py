@@ -6,14 +6,14 @@ from click.testing import CliRunner
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from avi_orch import open_store
+from avi_orch import Store, open_store
 from avi_orch.cli import main
 from avi_orch.learners.policy import MLPPolicy
-from avi_orch.pipeline import RunError, fit_options
 from avi_orch.planning import ADP, value_iteration
 from avi_orch.ravi import ADPBounds, Guarantee, conservative_policy, guarantee, robust_value_iteration
-from avi_orch.stages import JobSpec, estimate_bounds
-from avi_orch.store import Store, write_payload
+from avi_orch.runs import RunError, fit_options
+from avi_orch.stages import STAGES, JobSpec
+from avi_orch.store import write_payload
 from avi_orch.task import load_task, parse_task
 
 from .conftest import JOBS
@@ -40,10 +40,11 @@ def test_bound_estimation_known_answer(tmp_path):
     Store(tmp_path)
     down = constant_policy(0.999999, -np.pi / 2)
     refs = [write_payload(tmp_path, "policy", f"{i:032x}", down.state_dict()) for i in range(3)]
-    config = {"problem": task.problem(), "seed": 0, "bound_states": 40, "bound_rollouts": 3, "round": 1,
-              "start_sampling": "centre"}
-    df, meta = estimate_bounds(JobSpec("estimate", "e" * 32, str(tmp_path), config,
-                                       {"policies": refs, "distribution": None}))
+    config = {"problem": task.problem(), "seed": 0, "method": "bounds", "bound_states": 40, "bound_rollouts": 3,
+              "round": 1, "start_sampling": "centre"}
+    out = STAGES["estimate"].run(JobSpec("estimate", "e" * 32, "e" * 32, str(tmp_path), config,
+                                         {"policies": refs, "distribution": None}, "rooms", "ars"))
+    df, meta = out.payload, out.meta
     start = df[df.source == "door(0,0)-(0,1)"]
     assert start.successor.tolist() == ["none"]
     assert start.p_low.iloc[0] == pytest.approx(GAMMA**10, rel=1e-6)

@@ -1,5 +1,6 @@
 """Faults with real processes: SIGKILL and resume, dead workers, corruption, locks, Ctrl-C, checkpoints."""
 
+import json
 import os
 import signal
 import subprocess
@@ -12,7 +13,7 @@ import pandas as pd
 import pytest
 
 from avi_orch import open_store
-from avi_orch.stages import JobSpec, checkpoint_path, train
+from avi_orch.stages import STAGES, JobSpec
 from avi_orch.store import read_payload
 
 from .conftest import JOBS
@@ -185,7 +186,7 @@ def test_a_job_that_keeps_failing_ends_the_run_with_its_name(tmp_path):
     slow.write_text(TINY.read_text().replace("iterations = 60", "iterations = 5000"))
     out = run_cli("run", slow, "--store", tmp_path / "s", "--name", "r", "--job-timeout", "1",
                   "--max-attempts", "2")
-    assert out.returncode == 2
+    assert out.returncode == 1  # a failed run (bad input is 2)
     assert "failed after 2 attempts: timed out after 1 s" in out.stderr and "job train door(" in out.stderr
     jobs = open_store(tmp_path / "s").table("jobs", run="r")
     assert (jobs.status == "failed").sum() >= 2
@@ -194,20 +195,22 @@ def test_a_job_that_keeps_failing_ends_the_run_with_its_name(tmp_path):
 
 def test_ars_checkpoint_resume_is_bit_identical(tmp_path, monkeypatch):
     from avi_orch import stages
+    from avi_orch.learners.ars import ARS
     from avi_orch.task import load_task
 
     task = load_task(TINY)
     config = {"problem": task.problem(), "seed": 0, "source": 0, "target": 1, "round": 1,
               "start_sampling": "centre",
               "learner": {**task.learner.__dict__, "hidden": list(task.learner.hidden), "iterations": 30}}
-    spec = JobSpec("train", "ab" * 16, str(tmp_path), config, {"policy": None, "distribution": None},
-                   checkpoint_every=10)
+    spec = JobSpec("train", "ab" * 16, "ab" * 16, str(tmp_path), config, {"policy": None, "distribution": None},
+                   "rooms", "ars", checkpoint_every=10)
     (tmp_path / "checkpoints").mkdir()
     first = stages.execute(spec)
     uninterrupted, meta_a = read_payload(tmp_path, first.ref), first.meta
+    stats_a = read_payload(tmp_path, first.companions[0])
     assert not any((tmp_path / "checkpoints").iterdir())  # removed once the job's output exists
 
-    real_save = stages.save_checkpoint
+    real_save = ARS._save
     calls = []
 
     def save_then_die(*args):
@@ -216,14 +219,16 @@ def test_ars_checkpoint_resume_is_bit_identical(tmp_path, monkeypatch):
         if len(calls) == 2:
             raise KeyboardInterrupt  # the job dies right after its checkpoint at iteration 20
 
-    monkeypatch.setattr(stages, "save_checkpoint", save_then_die)
+    monkeypatch.setattr(ARS, "_save", staticmethod(save_then_die))
     with pytest.raises(KeyboardInterrupt):
-        train(spec)
-    assert checkpoint_path(spec).exists()
-    monkeypatch.setattr(stages, "save_checkpoint", real_save)
+        STAGES["train"].run(spec)
+    assert spec.checkpoint.with_suffix(".pt").exists()
+    assert json.loads(spec.progress_file.read_text())["done"] == 10  # reported with the last whole checkpoint
+    monkeypatch.setattr(ARS, "_save", staticmethod(real_save))
     second = stages.execute(spec)
     resumed, meta_b = read_payload(tmp_path, second.ref), second.meta
     assert meta_b["resumed_from_iteration"] == 20
     assert meta_a["samples"] == meta_b["samples"]
+    pd.testing.assert_frame_equal(stats_a, read_payload(tmp_path, second.companions[0]))  # statistics too
     for k in uninterrupted:
         assert np.array_equal(uninterrupted[k].numpy(), resumed[k].numpy()), k

@@ -17,6 +17,7 @@ and a checkpointed state resumes bit-identically.
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, ClassVar
@@ -28,6 +29,7 @@ import numpy as np
 
 SCALING = 8.0
 WALL_HEIGHT = 4.0
+TIMESTEP = 0.02
 FRAME_SKIP = 5  # control period 0.1 s
 
 
@@ -64,7 +66,7 @@ def ant_xml_path() -> str:
 
 def build_spec(maze: MazeSpec) -> mujoco.MjSpec:
     spec = mujoco.MjSpec.from_file(ant_xml_path())
-    spec.option.timestep = 0.02
+    spec.option.timestep = TIMESTEP
     spec.default.geom.solref = [0.02, 1.0]
     spec.default.geom.solimp = [0.995, 0.995, 0.01, 0.5, 2.0] if maze.block else [0.8, 0.8, 0.01, 0.5, 2.0]
     for act in spec.actuators:
@@ -175,17 +177,39 @@ class AntBatch:
         return state[:, 1:3]
 
 
+# Process-wide: once an OpenGL context has failed, a second mujoco.Renderer attempt can abort the
+# whole process (GLFW without a display: libc++abi "recursive initialization"), so never retry.
+_GL_FAILURE: str | None = None
+
+
+def _no_gl_error(detail: str) -> RuntimeError:
+    gl = os.environ.get("MUJOCO_GL")
+    setting = f"MUJOCO_GL={gl!r}" if gl else "MUJOCO_GL unset"
+    return RuntimeError(f"render_mode='rgb_array' needs an OpenGL context and none could be made ({setting}: "
+                        f"{detail}). Set MUJOCO_GL=egl (headless) before importing mujoco, or use "
+                        "render_mode=None: stepping needs no OpenGL")
+
+
 class AntMazeEnv(gym.Env):
     """The ant in a maze: observation qpos[:15(+2)] + qvel[:14(+2)] + [0.001 t] (30 or 34 dims).
 
     Reward 1 (the paper's, not the code's 100) on entering the goal rectangle
-    over the torso xy; the episode ends there or after ``horizon + 1`` steps.
+    over the torso xy; the episode ends there or after ``horizon + 1`` steps
+    (the registered ``max_episode_steps`` is the default ``horizon + 1``).
+
+    ``render_mode="rgb_array"`` renders with ``mujoco.Renderer``, which needs an
+    OpenGL context (``MUJOCO_GL=egl`` headless); without one, ``render()`` raises
+    a RuntimeError and construction, reset and step are unaffected.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"],
+                                          "render_fps": round(1.0 / (TIMESTEP * FRAME_SKIP))}  # 10
+    RENDER_SIZE: ClassVar[int] = 480
 
     def __init__(self, maze: str = "AntMaze", goal: tuple[tuple[float, float], tuple[float, float]] | None = None,
                  horizon: int | None = None, render_mode: str | None = None) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: {render_mode!r} is not supported; use None or 'rgb_array'")
         self.batch = AntBatch(maze)
         self.maze = MAZES[maze]
         self.model = self.batch.model
@@ -195,10 +219,12 @@ class AntMazeEnv(gym.Env):
         self.goal = np.array(goal or GOALS[maze], dtype=float)
         self.render_mode = render_mode
         obs_dim = 15 + self.n_block + 14 + self.n_block + 1
+        # Unbounded on purpose: velocities (and a launched or fallen body) have no physical bound,
+        # so any finite box would be violated, not merely loose.
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float64)
         self.action_space = gym.spaces.Box(-30.0, 30.0, shape=(8,), dtype=np.float64)
         self._t = 0
-        self._renderer: Any = None
+        self._renderer: mujoco.Renderer | None = None
 
     def _obs(self) -> np.ndarray:
         q, v, n = self.data.qpos, self.data.qvel, self.n_block
@@ -229,15 +255,38 @@ class AntMazeEnv(gym.Env):
         truncated = not reached and self._t > self.horizon
         return self._obs(), float(reached), reached, truncated, {"xy": self.data.qpos[:2].copy()}
 
-    def render(self) -> np.ndarray:
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            name = self.spec.id if self.spec is not None else f"avi_orch/{self.maze.name}-v0"
+            gym.logger.warn("You are calling render method without specifying any render mode. You can specify "
+                            f'the render_mode at initialization, e.g. gym.make("{name}", render_mode="rgb_array")')
+            return None
         if self._renderer is None:
-            try:
-                self._renderer = mujoco.Renderer(self.model, 480, 480)
-            except Exception as exc:  # no OpenGL context (set MUJOCO_GL=egl where EGL exists)
-                raise RuntimeError(f"rendering needs an OpenGL context ({exc}); set MUJOCO_GL=egl or osmesa, "
-                                   "or draw the top-down map instead") from None
+            self._renderer = self._make_renderer()
         self._renderer.update_scene(self.data)
         return self._renderer.render()
+
+    def _make_renderer(self) -> mujoco.Renderer:
+        """A renderer, or one RuntimeError that says why (the backend's own messages folded in)."""
+        global _GL_FAILURE
+        if _GL_FAILURE is None:
+            with warnings.catch_warnings(record=True) as caught:  # GLFW reports its failure as warnings
+                warnings.simplefilter("always")
+                try:
+                    renderer = mujoco.Renderer(self.model, self.RENDER_SIZE, self.RENDER_SIZE)
+                except Exception as exc:  # FatalError (no context), ImportError or AttributeError (no backend)
+                    notes = [str(w.message) for w in caught] + [f"{type(exc).__name__}: {exc}"]
+                    _GL_FAILURE = "; ".join(dict.fromkeys(notes))
+            if _GL_FAILURE is None:
+                for w in caught:  # a working backend's warnings are the user's business: pass them on
+                    warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+                return renderer
+        raise _no_gl_error(_GL_FAILURE)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
 
 # goal rectangles (x-range, y-range) -> as (low corner, high corner), facts §6.2-6.4

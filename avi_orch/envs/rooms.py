@@ -26,6 +26,7 @@ from avi_orch.envs.layouts import Layout, builtin_layout
 
 ACTION_LOW = np.array([-1.0, -np.pi / 2])
 ACTION_HIGH = np.array([1.0, np.pi / 2])
+DEFAULT_HORIZON = 250  # the registered TimeLimit is DEFAULT_HORIZON + 1 (see RoomsEnv)
 
 
 class RoomsGeometry:
@@ -134,10 +135,25 @@ class RoomsEnv(gym.Env):
     Start states are uniform in the 1×1 square at the centre of the initial
     region; the episode terminates on entering the goal region (reward 1) or on
     a collision (reward 0, a failure), and is truncated after ``horizon + 1``
-    steps (the reference's counter rule, Q6).
+    steps (the reference's counter rule, Q6). ``avi_orch/Rooms-v0`` registers
+    ``max_episode_steps = DEFAULT_HORIZON + 1``, the same step; pass
+    ``max_episode_steps=horizon + 1`` to ``gym.make`` with a longer horizon.
+
+    ``render_mode="rgb_array"`` draws a top-down map in numpy: image row ↔ state
+    axis 0, column ↔ axis 1 (room (a, b) sits at row a, column b), ``RENDER_SCALE``
+    pixels per unit.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}  # one move a frame
+    RENDER_SCALE: ClassVar[int] = 8
+    WALL: ClassVar[tuple[int, int, int]] = (40, 40, 40)
+    OBSTACLE: ClassVar[tuple[int, int, int]] = (110, 110, 110)
+    FREE: ClassVar[tuple[int, int, int]] = (255, 255, 255)
+    AGENT: ClassVar[tuple[int, int, int]] = (20, 60, 200)
+    INITIAL_TINT: ClassVar[tuple[int, int, int]] = (60, 180, 75)
+    GOAL_TINT: ClassVar[tuple[int, int, int]] = (230, 70, 50)
+    REGION_TINTS: ClassVar[tuple[tuple[int, int, int], ...]] = ((255, 200, 40), (70, 170, 230), (180, 90, 220),
+                                                                  (240, 130, 180), (120, 200, 170))
 
     def __init__(
         self,
@@ -145,10 +161,14 @@ class RoomsEnv(gym.Env):
         regions: Any = None,
         initial: str | None = None,
         goal: str | None = None,
-        horizon: int = 250,
+        horizon: int = DEFAULT_HORIZON,
+        render_mode: str | None = None,
     ) -> None:
         from avi_orch.regions import RegionSet, doorway_regions
 
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: {render_mode!r} is not supported; use None or 'rgb_array'")
+        self.render_mode = render_mode
         self.layout = make_layout(layout)
         self.geometry = RoomsGeometry(self.layout)
         if regions is None:
@@ -159,10 +179,14 @@ class RoomsEnv(gym.Env):
         self.initial = self.regions.index(initial) if initial else 0
         self.goal = self.regions.index(goal) if goal else len(self.regions) - 1
         self.horizon = horizon
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64)
+        # Legal states lie in [0, extent); a blocked move's end point (returned before the episode
+        # ends) is at most one unit beyond, since speeds are clipped to [-1, 1].
+        extent = np.array(self.layout.extent, dtype=np.float64)
+        self.observation_space = gym.spaces.Box(np.full(2, -1.0), extent + 1.0, dtype=np.float64)
         self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float64)
         self._state = np.zeros(2)
         self._moves = 0
+        self._background: np.ndarray | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -182,3 +206,42 @@ class RoomsEnv(gym.Env):
         info = {"region": region, "crashed": crashed}
         truncated = not (crashed or reached) and self._moves > self.horizon
         return self._state.copy(), float(reached), crashed or reached, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            name = self.spec.id if self.spec is not None else "avi_orch/Rooms-v0"
+            gym.logger.warn("You are calling render method without specifying any render mode. You can specify "
+                            f'the render_mode at initialization, e.g. gym.make("{name}", render_mode="rgb_array")')
+            return None
+        frame = self._map().copy()
+        # the agent: a disc of radius 0.5 units at the state, clipped to the image
+        u, v = self._pixel_centres()
+        disc = (u[:, None] - self._state[0]) ** 2 + (v[None, :] - self._state[1]) ** 2 <= 0.25
+        frame[disc] = self.AGENT
+        return frame
+
+    def _pixel_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """State coordinates of the pixel centres along axis 0 (rows) and axis 1 (columns)."""
+        k = self.RENDER_SCALE
+        h, w = (round(e * k) for e in self.layout.extent)
+        return (np.arange(h) + 0.5) / k, (np.arange(w) + 0.5) / k
+
+    def _map(self) -> np.ndarray:
+        """The static layout image, built once: free space white, walls dark, regions tinted."""
+        if self._background is None:
+            u, v = self._pixel_centres()
+            pts = np.stack(np.meshgrid(u, v, indexing="ij"), axis=-1).reshape(-1, 2)
+            free = self.geometry.legal(pts)
+            obstacle = self.geometry.in_obstacle(pts)
+            img = np.empty((len(pts), 3), dtype=np.float64)
+            img[:] = self.WALL
+            img[free] = self.FREE
+            # locate resolves overlapping boxes in the env's own priority order
+            region = np.where(free & ~obstacle, self.regions.locate(pts), -1)
+            for i in range(len(self.regions)):
+                tint = (self.INITIAL_TINT if i == self.initial else self.GOAL_TINT if i == self.goal
+                        else self.REGION_TINTS[i % len(self.REGION_TINTS)])
+                img[region == i] = 0.55 * np.array(self.FREE) + 0.45 * np.array(tint)
+            img[obstacle] = self.OBSTACLE
+            self._background = img.round().astype(np.uint8).reshape(len(u), len(v), 3)
+        return self._background

@@ -1,8 +1,8 @@
 """Augmented Random Search, V2-t (Mania et al. 2018), as the reference trains rooms options (facts §3.3).
 
-Each iteration evaluates all 2N perturbed policies θ ± νδ_k together: one
-batched rollout of 2N episodes (see ``avi_orch.rollouts``), so there is no
-Python loop over rollouts.
+Each iteration evaluates all 2N perturbed policies θ ± νδ_k together: one batched rollout of 2N
+episodes in the family's edge environment (``Problem.option_rollouts``), so there is no Python loop
+over rollouts. It runs on any family (the rooms, as the paper; the ant, as SpectRL's setting).
 
 Deliberate choices, each documented in the task file (``[learner]``):
 
@@ -20,31 +20,42 @@ Deliberate choices, each documented in the task file (``[learner]``):
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import pandas as pd
+import torch
 
-from avi_orch.envs.rooms import RoomsGeometry
+from avi_orch.config import setting
+from avi_orch.families.base import Actor, OptionRollouts, Problem, StartSampler
+from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
 from avi_orch.learners.policy import MLPPolicy
-from avi_orch.regions import RegionSet
-from avi_orch.rollouts import OptionRollouts, option_rollouts
 
 
 @dataclass(frozen=True)
 class ARSConfig:
-    iterations: int = 200  # per option per A-AVI round (code; the paper says 300)
-    directions: int = 30
-    top: int = 15
-    noise: float = 0.05
-    step_size: float = 0.3
-    hidden: tuple[int, ...] = (30, 30)
-    success_bonus: float = 10.0
-    reference_step: bool = True
-    normalization: str = "per-dimension"  # or "none"
-    closest_includes_final: bool = False  # True: the objective's closest approach counts the final state
-    paired_starts: bool = False  # True: θ+νδ and θ-νδ start from the same state (common random numbers)
-    crash_penalty: float = 0.0  # subtracted from the objective of a rollout that ends in a collision
+    iterations: int = setting(200, "ARS iterations per option per round (the code's 200; the paper says 300).",
+                              gt=0)
+    directions: int = setting(30, "Perturbation directions N per iteration (2N rollouts).", gt=0)
+    top: int = setting(15, "Best directions b used in the update (at most `directions`).", gt=0)
+    noise: float = setting(0.05, "Perturbation scale ν.", gt=0)
+    step_size: float = setting(0.3, "Step size α.", gt=0)
+    hidden: tuple[int, ...] = setting((30, 30), "Hidden layer widths of the tanh MLP option policy.", gt=0)
+    success_bonus: float = setting(10.0, "Sparse term of the ARS objective (the code's 10; the task reward "
+                                         "stays 1).", gt=0)
+    reference_step: bool = setting(True, "Keep the reference's extra factor ν in the ARS step (Q2).")
+    normalization: str = setting("per-dimension", "Observation normaliser: per dimension (fixes Q1) or none.",
+                                 choices=("per-dimension", "none"))
+    closest_includes_final: bool = setting(False, "Count the final state in the objective's closest "
+                                                  "approach (the code does not, Q7).")
+    paired_starts: bool = setting(False, "θ+νδ and θ−νδ start from the same state (common random numbers).")
+    crash_penalty: float = setting(0.0, "Subtracted from the objective of a rollout that collides "
+                                        "(0: the reference).", ge=0)
+
+    def check(self) -> str | None:
+        return "top: must not exceed learner.directions" if self.top > self.directions else None
 
 
 class RunningStats:
@@ -66,9 +77,6 @@ class RunningStats:
         return mean, np.where(var > 1e-8, np.sqrt(var), 1.0)
 
 
-StartSampler = Callable[[int, np.random.Generator], np.ndarray]
-
-
 def edge_objective(rollouts: OptionRollouts, target: int, config: ARSConfig, gamma: float) -> np.ndarray:
     """The reference's ``cum_reward``: closest approach plus the discounted sparse bonus (facts §1.9).
 
@@ -86,37 +94,42 @@ class ARSProgress:
     iteration: int = 0
     samples: int = 0
     stats: RunningStats | None = None
+    history: list[dict[str, float]] | None = None  # one row of training statistics per iteration
 
 
-Checkpoint = Callable[[MLPPolicy, ARSProgress], None]
+class PerturbedPolicies:
+    """Rollout i runs parameters ``thetas[i]`` (or ``thetas[0]`` for all): an ``Actor`` for ARS's batch."""
+
+    def __init__(self, policy: MLPPolicy, thetas: np.ndarray) -> None:
+        self.policy, self.thetas = policy, thetas
+
+    def __call__(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        thetas = self.thetas if rows is None or len(self.thetas) == 1 else self.thetas[rows]
+        return self.policy.forward(thetas, obs)
 
 
 def train_ars(
     policy: MLPPolicy,
     config: ARSConfig,
-    geometry: RoomsGeometry,
-    regions: RegionSet,
+    problem: Problem,
     source: int,
     target: int,
     sample_starts: StartSampler,
     rng: np.random.Generator,
-    max_steps: int,
-    gamma: float,
     progress: ARSProgress | None = None,
-    checkpoint: Checkpoint | None = None,
-    checkpoint_every: int = 0,
-) -> tuple[MLPPolicy, int]:
-    """Continue training ``policy`` on edge source → target; returns (policy, env steps used).
+    on_iteration: Any = None,
+) -> tuple[MLPPolicy, ARSProgress]:
+    """Continue training ``policy`` on edge source → target for ``config.iterations`` iterations.
 
-    With ``progress`` (restored from a checkpoint together with ``rng``'s
-    state) training resumes at that iteration. ``checkpoint`` is called every
-    ``checkpoint_every`` iterations.
+    With ``progress`` (restored from a checkpoint together with ``rng``'s state) training resumes at
+    that iteration. ``on_iteration(policy, progress)`` runs after every iteration (checkpoints, reports).
     """
     n, b = config.directions, config.top
-    centre = regions.regions[target].centre
     if progress is None:
         progress = ARSProgress(stats=RunningStats(policy.sizes[0]) if config.normalization == "per-dimension"
                                else None)
+    if progress.history is None:
+        progress.history = []
     stats = progress.stats
     while progress.iteration < config.iterations:
         delta = rng.standard_normal((n, policy.dim))
@@ -124,11 +137,10 @@ def train_ars(
         starts = sample_starts(n, rng) if config.paired_starts else sample_starts(2 * n, rng)
         if config.paired_starts:
             starts = np.concatenate([starts, starts])
-        ro = option_rollouts(geometry, regions, source, centre, policy, thetas, starts,
-                             max_steps, keep_visited=stats is not None,
-                             include_final=config.closest_includes_final)
+        ro = problem.option_rollouts(source, target, PerturbedPolicies(policy, thetas), starts, rng,
+                                     keep_visited=stats is not None, include_final=config.closest_includes_final)
         progress.samples += ro.total_steps
-        r = edge_objective(ro, target, config, gamma)
+        r = edge_objective(ro, target, config, problem.gamma)
         r_plus, r_minus = r[:n], r[n:]
         keep = np.argsort(-np.maximum(r_plus, r_minus), kind="stable")[:b]
         sigma = np.concatenate([r_plus[keep], r_minus[keep]]).std()
@@ -138,7 +150,84 @@ def train_ars(
             stats.push(ro.visited)
             policy.obs_mean, policy.obs_std = stats.mean_std()
         progress.iteration += 1
-        if checkpoint is not None and checkpoint_every > 0 and progress.iteration % checkpoint_every == 0 \
-                and progress.iteration < config.iterations:
-            checkpoint(policy, progress)
-    return policy, progress.samples
+        progress.history.append({
+            "iteration": progress.iteration, "samples": progress.samples, "objective_mean": float(r.mean()),
+            "objective_max": float(r.max()), "objective_std_top": float(sigma),
+            "success": float((ro.final_region == target).mean()), "crash": float(ro.crashed.mean()),
+            "distance": float(-ro.closest.mean())})
+        if on_iteration is not None:
+            on_iteration(policy, progress)
+    return policy, progress
+
+
+class ARS(Learner):
+    """ARS options (facts §3.3): a tanh MLP per edge, its parameters carried from round to round.
+
+    The observation normaliser restarts every round, as in the reference, and is applied from the
+    second iteration on. A checkpoint (parameters, normaliser, counters, RNG state, statistics) is
+    written every ``checkpoint_iterations`` iterations.
+    """
+
+    name = "ars"
+    config = ARSConfig
+
+    def train(self, job: TrainJob) -> TrainOutput:
+        cfg: ARSConfig = job.config
+        problem = job.problem
+        rng = np.random.default_rng(job.seed)
+        resumed = self._restore(job, rng)
+        if resumed is not None:
+            policy, progress = resumed
+        elif job.previous is not None:
+            policy, progress = MLPPolicy.from_state_dict(job.previous), None  # parameters carry over
+        else:
+            policy = MLPPolicy.initial((problem.obs_dim, *cfg.hidden, problem.act_dim), problem.action_scale, rng)
+            progress = None
+        resumed_from = None if progress is None else progress.iteration
+
+        def on_iteration(p: MLPPolicy, prog: ARSProgress) -> None:
+            every = job.checkpoint_iterations
+            saved = every > 0 and prog.iteration % every == 0 and prog.iteration < cfg.iterations
+            if saved:
+                self._save(job, p, prog, rng)
+            job.report({"unit": "iterations", "done": prog.iteration, "total": cfg.iterations,
+                        "success": prog.history[-1]["success"]}, saved)
+
+        policy, progress = train_ars(policy, cfg, problem, job.source, job.target, job.starts, rng, progress,
+                                     on_iteration)
+        meta: dict[str, Any] = {"samples": progress.samples}
+        if resumed_from is not None:
+            meta["resumed_from_iteration"] = resumed_from
+        return TrainOutput(policy.state_dict(), meta, pd.DataFrame(progress.history))
+
+    def actor(self, state: dict[str, Any], problem: Problem) -> Actor:
+        policy = MLPPolicy.from_state_dict(state)
+        return PerturbedPolicies(policy, policy.theta[None])
+
+    # ------------------------------------------------------------------ checkpoints
+    @staticmethod
+    def _save(job: TrainJob, policy: MLPPolicy, progress: ARSProgress, rng: np.random.Generator) -> None:
+        state: dict[str, Any] = {f"policy.{k}": v for k, v in policy.state_dict().items()}
+        state |= {"iteration": progress.iteration, "samples": progress.samples,
+                  "rng": json.dumps(rng.bit_generator.state), "history": json.dumps(progress.history)}
+        if progress.stats is not None:
+            state |= {"stats.n": progress.stats.n, "stats.total": torch.from_numpy(progress.stats.total.copy()),
+                      "stats.total_sq": torch.from_numpy(progress.stats.total_sq.copy())}
+        path, = job.checkpoint_files(".pt")
+        save_atomically(path, lambda f: torch.save(state, f))
+
+    @staticmethod
+    def _restore(job: TrainJob, rng: np.random.Generator) -> tuple[MLPPolicy, ARSProgress] | None:
+        if job.checkpoint is None:
+            return None
+        state = load_checkpoint(job.checkpoint_files(".pt")[0])
+        if state is None:
+            return None
+        policy = MLPPolicy.from_state_dict({k[7:]: v for k, v in state.items() if k.startswith("policy.")})
+        stats = None
+        if "stats.n" in state:
+            stats = RunningStats(policy.sizes[0])
+            stats.n = state["stats.n"]
+            stats.total, stats.total_sq = state["stats.total"].numpy().copy(), state["stats.total_sq"].numpy().copy()
+        rng.bit_generator.state = json.loads(state["rng"])
+        return policy, ARSProgress(state["iteration"], state["samples"], stats, json.loads(state["history"]))

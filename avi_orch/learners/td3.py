@@ -11,9 +11,10 @@ gradient step per env step, the actor updated every step (no delayed policy
 update), target networks updated every 2 train steps.
 
 ``train_td3`` trains one edge's option for a round (facts §3.2, §3.4) in the
-edge MDP: start states from D_source, the episode ends on entering any other
-region or after ``max_steps + 1`` steps, reward −‖xy − centre(target)‖ each
-step. Deliberate change (Q17): a timeout is *not* a terminal for the TD
+edge MDP of any family (``Problem.edge_env``): start states from D_source, the
+episode ends on entering any other region, on a collision, or after
+``max_steps + 1`` steps, reward −‖xy − centre(target)‖ each step. Deliberate
+change (Q17): a timeout is *not* a terminal for the TD
 target (``timeout_terminal = false``); the reference's behaviour is
 ``timeout_terminal = true``.
 
@@ -29,45 +30,49 @@ import json
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cached_property
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
+import pandas as pd
 import torch
 from torch import nn
 
-if TYPE_CHECKING:
-    from avi_orch.envs.ant import AntBatch
-    from avi_orch.regions import RegionSet
+from avi_orch.config import setting
+from avi_orch.families.base import Actor as PolicyActor
+from avi_orch.families.base import EdgeEnv, Problem, StartSampler, distance_reward
+from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
 
 
 @dataclass(frozen=True)
 class TD3Config:
-    hidden: tuple[int, int] = (300, 300)
-    actor_lr: float = 1e-4
-    critic_lr: float = 1e-3
-    gamma: float = 0.95  # the TD discount (the ADP's stays 0.99)
-    tau: float = 0.005
-    target_every: int = 2  # [code] soft target update every 2 train steps
-    actor_every: int = 1  # [code] no delayed policy update (the paper's TD3 uses 2)
-    target_noise: float = 0.2  # raw action units, as the code
-    target_noise_clip: float = 0.5
-    exploration_std: float = 3.0  # = 0.1 x the action bound 30
-    batch_size: int = 100
-    buffer_size: int = 200_000
-    train_every: int = 1  # [code] one train step per env step; the paper: every 2 env steps
-    steps: int = 100_000  # counted env steps per option per A-AVI round (whole episodes, as the code)
-    warmup: int = 500  # first round only: steps of the noisy initial policy, no updates, not counted
-    timeout_terminal: bool = False  # True: the reference's Q17 (a timeout ends the TD target)
-    push_penalty: float = 10.0  # AntPush: subtracted while the block's y displacement exceeds 0.01
+    hidden: tuple[int, int] = setting((300, 300), "Actor: obs → h0 → h1 → actions (tanh × bound); critics (two): "
+                                                  "obs → h0, concat action → h1 → 1.", gt=0, length=2)
+    actor_lr: float = setting(1e-4, "Actor Adam learning rate.", gt=0)
+    critic_lr: float = setting(1e-3, "Critics' Adam learning rate.", gt=0)
+    gamma: float = setting(0.95, "TD discount (the ADP's stays `env.gamma`).", gt=0, lt=1)
+    tau: float = setting(0.005, "Soft target update rate.", gt=0, le=1)
+    target_every: int = setting(2, "[code] Train steps between target updates.", gt=0)
+    actor_every: int = setting(1, "[code] Train steps between actor updates (the TD3 paper's delay is 2).", gt=0)
+    target_noise: float = setting(0.2, "Target policy smoothing noise, raw action units (the code).", ge=0)
+    target_noise_clip: float = setting(0.5, "Clip of the smoothing noise, raw action units.", ge=0)
+    exploration_std: float = setting(3.0, "Gaussian exploration in raw action units (0.1 × the ant's bound 30).",
+                                     gt=0)
+    batch_size: int = setting(100, "Minibatch size.", gt=0)
+    buffer_size: int = setting(200_000, "Replay capacity; the buffer carries over across rounds (npz).", gt=0)
+    train_every: int = setting(1, "[code] Counted env steps per train step (the paper: 2).", gt=0)
+    steps: int = setting(100_000, "Counted env steps per option per round (whole episodes, as the code).", gt=0)
+    warmup: int = setting(500, "First round only: uncounted steps of the noisy initial policy, no updates.", ge=0)
+    timeout_terminal: bool = setting(False, "true: a timeout ends the TD target, the reference's Q17.")
+    push_penalty: float = setting(10.0, "AntPush only: subtracted from the reward while the block's y "
+                                        "displacement exceeds 0.01 (§3.2).", ge=0)
 
 
 class Actor(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, int], bound: float) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, int], bound: torch.Tensor) -> None:
         super().__init__()
         self.net = nn.Sequential(nn.Linear(obs_dim, hidden[0]), nn.ReLU(), nn.Linear(hidden[0], hidden[1]),
                                  nn.ReLU(), nn.Linear(hidden[1], act_dim), nn.Tanh())
-        self.bound = bound
+        self.bound = bound  # per action dimension; not a parameter, so not in the state_dict
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs) * self.bound
@@ -132,13 +137,14 @@ class ReplayBuffer:
 
 
 class TD3:
-    def __init__(self, obs_dim: int, act_dim: int, bound: float, config: TD3Config, seed: int) -> None:
-        self.config, self.bound = config, bound
+    def __init__(self, obs_dim: int, act_dim: int, bound: np.ndarray, config: TD3Config, seed: int) -> None:
+        self.config, self.bound = config, np.asarray(bound, dtype=float)
+        bound_t = self.bound_t = torch.as_tensor(self.bound, dtype=torch.float32)
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        self.actor = Actor(obs_dim, act_dim, config.hidden, bound)
+        self.actor = Actor(obs_dim, act_dim, config.hidden, bound_t)
         self.critics = nn.ModuleList([Critic(obs_dim, act_dim, config.hidden) for _ in range(2)])
-        self.actor_target = Actor(obs_dim, act_dim, config.hidden, bound)
+        self.actor_target = Actor(obs_dim, act_dim, config.hidden, bound_t)
         self.critics_target = nn.ModuleList([Critic(obs_dim, act_dim, config.hidden) for _ in range(2)])
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.critics_target.load_state_dict(self.critics.state_dict())
@@ -159,14 +165,15 @@ class TD3:
         obs, act, rew, next_obs, done = self.buffer.sample(cfg.batch_size, self.rng)
         with torch.no_grad():
             noise = (torch.randn_like(act) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
-            next_act = (self.actor_target(next_obs) + noise).clamp(-self.bound, self.bound)
+            next_act = torch.clamp(self.actor_target(next_obs) + noise, -self.bound_t, self.bound_t)
             target_q = torch.min(*(c(next_obs, next_act) for c in self.critics_target))
-            target = rew + cfg.gamma * (1.0 - done) * target_q  # timeouts count as terminal, as the code (Q17)
-        critic_loss = sum(nn.functional.huber_loss(c(obs, act), target) for c in self.critics)
+            target = rew + cfg.gamma * (1.0 - done) * target_q  # done: see timeout_terminal (Q17)
+        qs = [c(obs, act) for c in self.critics]
+        critic_loss = sum(nn.functional.huber_loss(q, target) for q in qs)
         self.critic_opt.zero_grad()
         critic_loss.backward()
         self.critic_opt.step()
-        out = {"critic_loss": float(critic_loss.detach())}
+        out = {"critic_loss": float(critic_loss.detach()), "q": float(qs[0].detach().mean())}
         self.train_steps += 1
         if self.train_steps % cfg.actor_every == 0:
             critic = self.critics[0]
@@ -232,37 +239,15 @@ class TD3Progress:
     warmup_done: int = 0
     episodes: int = 0
     successes: deque[bool] = field(default_factory=lambda: deque(maxlen=20))  # recent training episodes
+    history: list[dict[str, float]] = field(default_factory=list)  # one statistics row per episode
 
     @property
     def recent_success(self) -> float:
         return float(np.mean(self.successes)) if self.successes else 0.0
 
 
-@dataclass(frozen=True)
-class EdgeMDP:
-    """The per-edge training MDP of facts §3.2 in a batched simulator (see ``avi_orch.envs.ant.AntBatch``)."""
-
-    batch: AntBatch
-    regions: RegionSet  # over the torso xy
-    source: int
-    target: int
-    max_steps: int
-    push_penalty: float = 0.0  # AntPush only
-
-    @cached_property
-    def target_centre(self) -> np.ndarray:
-        return self.regions.regions[self.target].centre
-
-    def reward(self, obs: np.ndarray) -> float:
-        r = -float(np.linalg.norm(obs[:2] - self.target_centre))
-        if self.push_penalty and obs[16] > 0.01:  # the block pushed north jams the exit
-            r -= self.push_penalty
-        return r
-
-
-def train_td3(agent: TD3, mdp: EdgeMDP, sample_starts: Callable[[int, np.random.Generator], np.ndarray],
-              progress: TD3Progress, warmup: int, total: int,
-              on_episode: Callable[[TD3Progress], None] | None = None) -> TD3Progress:
+def train_td3(agent: TD3, env: EdgeEnv, sample_starts: StartSampler, progress: TD3Progress, warmup: int,
+              total: int, on_episode: Callable[[TD3Progress], None] | None = None) -> TD3Progress:
     """Run whole episodes of the edge MDP until ``total`` counted steps, one update per counted step.
 
     The first ``warmup`` steps (first round only) fill the buffer with the noisy initial policy and
@@ -271,32 +256,139 @@ def train_td3(agent: TD3, mdp: EdgeMDP, sample_starts: Callable[[int, np.random.
     only stops between episodes, so a checkpoint there resumes exactly.
     """
     cfg, rng = agent.config, agent.rng
-    batch, regions = mdp.batch, mdp.regions
     while progress.warmup_done < warmup or progress.steps < total:
-        state = batch.reset(sample_starts(1, rng), rng)
-        obs = batch.obs(state, 0)[0]
-        success = False
-        for t in range(1, mdp.max_steps + 2):  # at most max_steps + 1 steps (facts §6.1)
+        state = env.reset(sample_starts(1, rng), rng)
+        obs = env.observe(state, 0)[0]
+        success, ret, length, losses = False, 0.0, 0, []
+        for t in range(1, env.max_steps + 2):  # at most max_steps + 1 steps (facts §3.2, §6.1)
             act = agent.act(obs, explore=True)
-            state = batch.step(state, act[None])
-            next_obs = batch.obs(state, t)[0]
-            region = int(regions.locate(next_obs[None, :2])[0])
-            terminated = region >= 0 and region != mdp.source
-            timeout = not terminated and t > mdp.max_steps
+            state, crashed = env.step(state, act[None])
+            next_obs = env.observe(state, t)[0]
+            region = env.region(next_obs)
+            terminated = crashed or (region >= 0 and region != env.source)
+            timeout = not terminated and t > env.max_steps
             done = terminated or (timeout and cfg.timeout_terminal)
-            agent.buffer.add(obs, act, mdp.reward(next_obs), next_obs, done)
+            reward = env.reward(next_obs)
+            agent.buffer.add(obs, act, reward, next_obs, done)
+            ret, length = ret + reward, t
             if progress.warmup_done < warmup:
                 progress.warmup_done += 1
             else:
                 progress.steps += 1
                 if len(agent.buffer) >= cfg.batch_size and progress.steps % cfg.train_every == 0:
-                    agent.update()
+                    losses.append(agent.update())
             obs = next_obs
             if terminated or timeout:
-                success = region == mdp.target
+                success = not crashed and region == env.target
                 break
         progress.episodes += 1
         progress.successes.append(success)
+        progress.history.append({"episode": progress.episodes, "steps": progress.steps, "length": length,
+                                 "return": ret, "success": float(success),
+                                 "distance": -distance_reward(obs, env.target_centre),
+                                 **_means(losses)})
         if on_episode is not None:
             on_episode(progress)
     return progress
+
+
+def _means(losses: list[dict[str, float]]) -> dict[str, float]:
+    keys = ("critic_loss", "actor_loss", "q")
+    return {k: float(np.mean([x[k] for x in losses if k in x])) if losses else float("nan") for k in keys}
+
+
+class TD3Learner(Learner):
+    """TD3 options (facts §3.4): actor, critics, targets, optimisers and the replay buffer carry
+    over from round to round (the buffer as an npz companion, ``replay``). A checkpoint (learner and
+    buffer, each whole, tagged with the step) is written between episodes every
+    ``checkpoint_steps`` counted steps."""
+
+    name = "td3"
+    config = TD3Config
+    carried = ("replay",)
+    prunable = ("replay",)
+
+    def train(self, job: TrainJob) -> TrainOutput:
+        cfg: TD3Config = job.config
+        problem = job.problem
+        agent = TD3(problem.obs_dim, problem.act_dim, problem.action_scale, cfg, int(job.seed.generate_state(1)[0]))
+        first_round = job.previous is None
+        progress = self._restore(job, agent)
+        resumed_from = None if progress is None else progress.steps
+        if progress is None:
+            progress = TD3Progress()
+            if not first_round:  # the learner and its buffer carry over; this job's RNG streams are its own
+                agent.load_state(job.previous, job.carried["replay"], rngs=False)
+        env = problem.edge_env(job.source, job.target, cfg.push_penalty)
+        last_checkpoint = progress.steps
+
+        def on_episode(p: TD3Progress) -> None:
+            nonlocal last_checkpoint
+            saved = job.checkpoint_steps > 0 and p.steps - last_checkpoint >= job.checkpoint_steps \
+                and p.steps < cfg.steps
+            if saved:
+                self._save(job, agent, p)
+                last_checkpoint = p.steps
+            job.report({"unit": "steps", "done": p.steps, "total": cfg.steps, "episodes": p.episodes,
+                        "success": p.recent_success}, saved)
+
+        train_td3(agent, env, job.starts, progress, cfg.warmup if first_round else 0, cfg.steps, on_episode)
+        meta: dict[str, Any] = {"samples": progress.steps, "episodes": progress.episodes,
+                                "recent_success": progress.recent_success, "warmup": progress.warmup_done,
+                                "buffer": len(agent.buffer), "train_steps": agent.train_steps}
+        if resumed_from is not None:
+            meta["resumed_from_step"] = resumed_from
+        return TrainOutput(agent.state(), meta, pd.DataFrame(progress.history), {"replay": agent.replay()})
+
+    def actor(self, state: dict[str, Any], problem: Problem) -> PolicyActor:
+        """The deterministic actor (clipped to the action bound), batched over observations."""
+        sd = state["actor"]
+        hidden = (sd["net.0.weight"].shape[0], sd["net.2.weight"].shape[0])
+        bound = problem.action_scale
+        net = Actor(sd["net.0.weight"].shape[1], sd["net.4.weight"].shape[0], hidden,
+                    torch.as_tensor(bound, dtype=torch.float32))
+        net.load_state_dict(sd)
+        net.eval()
+
+        def act(obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+            with torch.no_grad():
+                a = net(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            return np.clip(a, -bound, bound).astype(float)
+
+        return act
+
+    # ------------------------------------------------------------------ checkpoints
+    @staticmethod
+    def _save(job: TrainJob, agent: TD3, progress: TD3Progress) -> None:
+        """Learner (torch) and buffer (npz), each whole; the buffer first, both tagged with the step."""
+        pt, npz = job.checkpoint_files(".pt", ".replay.npz")
+        tag = {"steps": progress.steps, "warmup_done": progress.warmup_done, "episodes": progress.episodes,
+               "successes": [bool(x) for x in progress.successes], "history": progress.history}
+        save_atomically(npz, lambda f: np.savez(f, **agent.replay(), steps=np.array(progress.steps),
+                                                episodes=np.array(progress.episodes)))
+        save_atomically(pt, lambda f: torch.save(agent.state() | {"progress": json.dumps(tag)}, f))
+
+    @staticmethod
+    def _restore(job: TrainJob, agent: TD3) -> TD3Progress | None:
+        """The job's checkpoint when both halves exist and belong together; else None."""
+        if job.checkpoint is None:
+            return None
+        pt, npz = job.checkpoint_files(".pt", ".replay.npz")
+        if not npz.exists():
+            return None
+        state = load_checkpoint(pt)
+        if state is None:
+            return None
+        try:
+            tag = json.loads(state.pop("progress"))
+            with np.load(npz, allow_pickle=False) as arrays:
+                replay = dict(arrays)
+            if int(replay.pop("steps")) != tag["steps"] or int(replay.pop("episodes")) != tag["episodes"]:
+                return None  # killed between writing the two halves: the pair does not match
+            agent.load_state(state, replay)
+        except Exception:  # a damaged checkpoint only costs the work since the job started
+            pt.unlink(missing_ok=True)
+            npz.unlink(missing_ok=True)
+            return None
+        return TD3Progress(tag["steps"], tag["warmup_done"], tag["episodes"], deque(tag["successes"], maxlen=20),
+                           tag["history"])

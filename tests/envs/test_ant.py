@@ -64,48 +64,6 @@ def test_goal_reward_is_one():
     assert 1.0 in rewards
 
 
-RENDER = """
-import numpy as np
-from avi_orch.envs.ant import AntMazeEnv
-env = AntMazeEnv("AntMaze", render_mode="rgb_array")
-env.reset(seed=0)
-env.step(np.zeros(8))
-try:
-    frame = env.render()
-    print("frame", frame.shape, float(frame.std()))
-except RuntimeError as exc:
-    print("error", exc)
-"""
-
-
-def _render(gl: str) -> str:
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "DISPLAY"} | {"MUJOCO_GL": gl}
-    out = subprocess.run([sys.executable, "-c", RENDER], capture_output=True, text=True, env=env, timeout=120)
-    assert out.returncode == 0, out.stderr
-    return out.stdout.strip().splitlines()[-1]
-
-
-def test_rendering_without_gl_fails_clearly_but_stepping_works():
-    line = _render("glfw")  # no DISPLAY: no OpenGL context
-    assert line.startswith("error") and "OpenGL" in line and "MUJOCO_GL=egl" in line
-
-
-def test_headless_rendering_with_egl():
-    try:
-        import ctypes.util
-
-        if not ctypes.util.find_library("EGL"):
-            pytest.skip("no libEGL on this machine")
-    except ImportError:
-        pytest.skip("no ctypes")
-    line = _render("egl")
-    assert line.startswith("frame (480, 480, 3)") and float(line.split()[-1]) > 10  # an image, not a blank
-
-
 def test_region_map_on_known_positions():
     from avi_orch.envs.ant import ant_regions
 
@@ -134,19 +92,21 @@ def test_start_samplers_and_the_q18_fix():
     assert obs[2] > 4.0  # the torso starts on the platforms (the reference set no height, Q18)
 
 
-def test_gym_registration_and_top_down_map(tmp_path):
+def test_gym_registration_and_the_fall_structure():
+    # (the top-down map drawing is avi_orch.figures' business and is tested with it)
     import gymnasium as gym
-    import matplotlib.image as mpimg
 
     import avi_orch.envs  # noqa: F401
-    from avi_orch.figures import ant_map
 
     env = gym.make("avi_orch/AntFall-v0")
     obs, _ = env.reset(seed=0)
     assert obs.shape == (34,)
-    counts = ant_map("AntFall", tmp_path / "fall.png")
-    assert counts == {"wall": 16, "chasm": 2, "block": 1}  # facts §6.4 structure
-    assert mpimg.imread(tmp_path / "fall.png").std() > 0.05
+    cells = [v for row in MAZES["AntFall"].structure for v in row]
+    assert (cells.count(1), cells.count(-1), cells.count("M")) == (16, 2, 1)  # facts §6.4 structure
+    model = env.unwrapped.model
+    names = [model.geom(i).name for i in range(model.ngeom)]
+    assert sum(n.startswith("wall_") for n in names) == 16 and "block_geom" in names
+    assert sum(n.startswith("platform_") for n in names) == len(cells) - 2  # no platform over the chasm
 
 
 def test_fall_block_in_the_chasm_can_be_crossed():
@@ -177,21 +137,23 @@ def test_fall_block_in_the_chasm_can_be_crossed():
     assert hole.data.qpos[2] < 2.0
 
 
-@pytest.mark.parametrize("maze", ["AntMaze", "AntPush"])
+@pytest.mark.parametrize("maze", ["AntMaze", "AntPush", "AntFall"])
 def test_batched_physics_matches_the_gym_env_exactly(maze):
+    """Three gym envs (different seeds and actions) against one AntBatch holding all three, bit for bit."""
     from avi_orch.envs.ant import STATE, AntBatch
 
-    env = AntMazeEnv(maze)
-    obs, _ = env.reset(seed=3)
+    envs = [AntMazeEnv(maze) for _ in range(3)]
     batch = AntBatch(maze)
-    state = np.empty((1, batch.nstate))
-    mujoco.mj_getState(env.model, env.data, state[0], STATE)
+    state = np.empty((len(envs), batch.nstate))
+    for i, env in enumerate(envs):
+        env.reset(seed=3 + i)
+        mujoco.mj_getState(env.model, env.data, state[i], STATE)
     rng = np.random.default_rng(0)
     for t in range(1, 31):
-        action = rng.uniform(-30, 30, 8)
-        obs, *_ = env.step(action)
-        state = batch.step(np.repeat(state, 3, axis=0), np.repeat(action[None], 3, axis=0))[:1]
-        np.testing.assert_array_equal(batch.obs(state, t)[0], obs)
+        actions = rng.uniform(-30, 30, (len(envs), 8))
+        obs = np.stack([env.step(a)[0] for env, a in zip(envs, actions, strict=True)])
+        state = batch.step(state, actions)
+        np.testing.assert_array_equal(batch.obs(state, t), obs)
 
 
 def test_reset_from_a_full_observation_restores_the_ant():

@@ -112,19 +112,22 @@ def test_region_map_doorways():
 
 
 def test_gym_env_matches_batched_stepper():
-    env = gym.make("avi_orch/Rooms-v0", layout="nine-rooms", horizon=250)
+    """Four gym envs step in lockstep with one batched RoomsGeometry.step call, bit for bit."""
     geometry = RoomsGeometry(builtin_layout("nine-rooms"))
-    obs, _ = env.reset(seed=3)
+    envs = [gym.make("avi_orch/Rooms-v0", layout="nine-rooms") for _ in range(4)]
+    obs = np.stack([env.reset(seed=3 + i)[0] for i, env in enumerate(envs)])
     rng = np.random.default_rng(0)
+    crashes = 0
     for _ in range(200):
-        action = rng.uniform([-1, -np.pi / 2], [1, np.pi / 2])
-        expected, blocked = geometry.step(obs[None], action[None])
-        obs2, _reward, terminated, truncated, info = env.step(action)
-        np.testing.assert_array_equal(obs2, expected[0])
-        assert info["crashed"] == bool(blocked[0])
-        obs = obs2
-        if terminated or truncated:
-            obs, _ = env.reset()
+        actions = rng.uniform([-1, -np.pi / 2], [1, np.pi / 2], size=(len(envs), 2))
+        expected, blocked = geometry.step(obs, actions)
+        for i, env in enumerate(envs):
+            obs_i, _reward, terminated, truncated, info = env.step(actions[i])
+            np.testing.assert_array_equal(obs_i, expected[i])
+            assert info["crashed"] == bool(blocked[i])
+            crashes += info["crashed"]
+            obs[i] = env.reset()[0] if terminated or truncated else obs_i
+    assert 0 < crashes < 200 * len(envs)  # both outcomes compared
 
 
 def test_env_start_and_horizon():

@@ -1,53 +1,55 @@
 import numpy as np
 
-from avi_orch.envs import RoomsGeometry, builtin_layout
-from avi_orch.learners import ars as ars_module
-from avi_orch.learners.ars import ARSConfig, RunningStats, train_ars
+from avi_orch.families.rooms import RoomsProblem
+from avi_orch.learners.ars import ARSConfig, PerturbedPolicies, RunningStats, train_ars
 from avi_orch.learners.policy import MLPPolicy
-from avi_orch.regions import doorway_regions
-from avi_orch.rollouts import option_rollouts
+from avi_orch.task import parse_task
 
 SCALE = np.array([1.0, np.pi / 2])
 
 
-def success_rate(policy, geometry, regions, source, target, rng):
-    starts = regions.sample_centre(source, 200, rng)
-    ro = option_rollouts(geometry, regions, source, regions.regions[target].centre, policy, policy.theta[None],
-                         starts, 20)
+def rooms_problem(layout: str) -> RoomsProblem:
+    return RoomsProblem(parse_task(f'name = "t"\n[env]\nlayout = "{layout}"\n').problem())
+
+
+def success_rate(policy, problem, source, target, rng):
+    starts = problem.regions.sample_centre(source, 200, rng)
+    ro = problem.option_rollouts(source, target, PerturbedPolicies(policy, policy.theta[None]), starts, rng)
     return (ro.final_region == target).mean()
 
 
 def test_ars_improves_a_simple_edge():
-    layout = builtin_layout("nine-rooms")
-    geometry, regions = RoomsGeometry(layout), doorway_regions(layout)
+    problem = rooms_problem("nine-rooms")
     rng = np.random.default_rng(4)
     policy = MLPPolicy.initial((2, 30, 30, 2), SCALE, rng)
-    before = success_rate(policy, geometry, regions, 1, 3, np.random.default_rng(0))
+    before = success_rate(policy, problem, 1, 3, np.random.default_rng(0))
     cfg = ARSConfig(iterations=40)
-    policy, samples = train_ars(policy, cfg, geometry, regions, 1, 3, lambda n, r: regions.sample_centre(1, n, r),
-                                rng, 20, 0.99)
-    after = success_rate(policy, geometry, regions, 1, 3, np.random.default_rng(0))
+    policy, progress = train_ars(policy, cfg, problem, 1, 3, lambda n, r: problem.regions.sample_centre(1, n, r),
+                                 rng)
+    after = success_rate(policy, problem, 1, 3, np.random.default_rng(0))
     assert before < 0.2 and after > 0.8
-    assert 40 * 60 <= samples <= 40 * 60 * 21
+    assert 40 * 60 <= progress.samples <= 40 * 60 * 21
+    assert [row["iteration"] for row in progress.history] == list(range(1, 41))  # one statistics row each
+    assert progress.history[-1]["success"] > progress.history[0]["success"]
 
 
 def test_ars_counts_every_perturbation_step(monkeypatch):
-    layout = builtin_layout("four-rooms")
-    geometry, regions = RoomsGeometry(layout), doorway_regions(layout)
+    problem = rooms_problem("four-rooms")
     seen = []
+    real = problem.option_rollouts
 
     def counting(*args, **kwargs):
-        ro = option_rollouts(*args, **kwargs)
+        ro = real(*args, **kwargs)
         assert len(ro.steps) == 2 * 7  # all 2N perturbed policies in one batched rollout
         seen.append(int(ro.steps.sum()))
         return ro
 
-    monkeypatch.setattr(ars_module, "option_rollouts", counting)
+    monkeypatch.setattr(problem, "option_rollouts", counting)
     rng = np.random.default_rng(0)
     policy = MLPPolicy.initial((2, 8, 2), SCALE, rng)
-    _, samples = train_ars(policy, ARSConfig(iterations=5, directions=7, top=3), geometry, regions, 0, 1,
-                           lambda n, r: regions.sample_centre(0, n, r), rng, 20, 0.99)
-    assert len(seen) == 5 and samples == sum(seen)
+    _, progress = train_ars(policy, ARSConfig(iterations=5, directions=7, top=3), problem, 0, 1,
+                            lambda n, r: problem.regions.sample_centre(0, n, r), rng)
+    assert len(seen) == 5 and progress.samples == sum(seen)
 
 
 def test_normaliser_is_per_dimension():

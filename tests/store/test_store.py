@@ -5,7 +5,9 @@ import pandas as pd
 import pytest
 import torch
 
-from avi_orch.store import ChecksumError, Store, artifact_key, read_payload, write_payload
+from avi_orch import Store
+from avi_orch.keys import identity as artifact_key
+from avi_orch.store import ChecksumError, read_payload, write_payload
 
 
 def test_key_depends_on_content_not_on_names():

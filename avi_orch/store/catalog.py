@@ -1,4 +1,4 @@
-"""The artifact store: immutable, content-addressed artifacts plus a catalog.
+"""The catalog of the artifact store: which artifacts exist, which runs used them, and the job log.
 
 Layout under the store root (default ``artifacts/``)::
 
@@ -9,126 +9,32 @@ Layout under the store root (default ``artifacts/``)::
     tmp/                        half-written files (cleaned on open)
     quarantine/                 artifacts that failed their checksum
 
-An artifact's key is a hash of its kind, the config that produced it, its
-inputs' keys and the code version, so the same task and seed give the same
-keys under any run name or store path. Payloads are written to ``tmp/`` and
-renamed into place (whole or not at all); their SHA-256 is recorded in the
-catalog and verified on every read. Workers only write payloads; the
-coordinating process alone writes the catalog.
+An artifact's key is a hash of what produced it and of the code that did (``avi_orch.keys``), so
+the same task and seed give the same keys under any run name or store path. Payloads
+(``avi_orch.store.payloads``) are written to ``tmp/`` and renamed into place; their SHA-256 is
+recorded here and verified on every read. Workers only write payloads; the coordinating process
+alone writes the catalog. The store knows artifacts, runs and refs, not what the stages mean: the
+results tables are built on it in ``avi_orch.tables``.
 """
 
 from __future__ import annotations
 
-import hashlib
-import io
 import json
 import os
 import shutil
 import sqlite3
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
-import torch
 
-from avi_orch import __version__
+from avi_orch.store.payloads import FORMATS, ArtifactRef, ChecksumError, StoreError, read_payload, sha256_of
 
-FORMATS = {"parquet": ".parquet", "torch": ".pt", "npz": ".npz"}
-
-
-PRUNED = "pruned"  # the format of a catalog row whose payload ``gc --replays`` removed
-
-
-class Arrays(dict):
-    """A payload of plain numpy arrays, stored as npz (read back with ``allow_pickle=False``)."""
-
-
-class StoreError(RuntimeError):
-    """The store is missing, damaged or used inconsistently."""
-
-
-class ChecksumError(StoreError):
-    """An artifact's bytes do not match its recorded checksum."""
-
-
-def artifact_key(kind: str, config: dict[str, Any], inputs: dict[str, str | None]) -> str:
-    """Key = hash of kind, producing config, input keys and code version (never run name or path)."""
-    blob = json.dumps({"kind": kind, "config": config, "inputs": inputs, "version": __version__},
-                      sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:32]
-
-
-@dataclass(frozen=True)
-class ArtifactRef:
-    """Where a payload lives and what it must hash to: all a worker needs to read it."""
-
-    key: str
-    kind: str
-    format: str
-    path: str  # relative to the store root
-    sha256: str
-    bytes: int
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def object_path(kind: str, key: str, fmt: str) -> str:
-    return f"objects/{kind}/{key[:2]}/{key}{FORMATS[fmt]}"
-
-
-def write_payload(root: str | Path, kind: str, key: str, payload: pd.DataFrame | dict[str, Any]) -> ArtifactRef:
-    """Write a payload atomically (temporary file, fsync, rename). Safe to call from workers.
-
-    A DataFrame becomes Parquet, ``Arrays`` npz, any other dict a torch file.
-    """
-    root = Path(root)
-    fmt = "parquet" if isinstance(payload, pd.DataFrame) else "npz" if isinstance(payload, Arrays) else "torch"
-    rel = object_path(kind, key, fmt)
-    final = root / rel
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = root / "tmp" / f"{key}.{os.getpid()}.{time.monotonic_ns()}{FORMATS[fmt]}"  # pid: see clean_tmp
-    tmp.parent.mkdir(parents=True, exist_ok=True)
-    with open(tmp, "wb") as f:
-        if fmt == "parquet":
-            pq.write_table(pa.Table.from_pandas(payload, preserve_index=False), f)
-        elif fmt == "npz":
-            np.savez(f, **payload)
-        else:
-            torch.save(payload, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-    return ArtifactRef(key, kind, fmt, rel, _sha256(final), final.stat().st_size)
-
-
-def read_payload(root: str | Path, ref: ArtifactRef) -> pd.DataFrame | dict[str, Any]:
-    """Read and checksum-verify a payload. Torch files load with ``weights_only=True``."""
-    path = Path(root) / ref.path
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise ChecksumError(f"artifact {ref.kind}/{ref.key} is missing at {ref.path}") from None
-    if hashlib.sha256(data).hexdigest() != ref.sha256:
-        raise ChecksumError(f"artifact {ref.kind}/{ref.key} fails its checksum ({ref.path})")
-    if ref.format == "parquet":
-        return pq.read_table(io.BytesIO(data)).to_pandas()
-    if ref.format == "npz":
-        with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
-            return Arrays(arrays)
-    return torch.load(io.BytesIO(data), weights_only=True)
-
+PRUNED = "pruned"  # the format of a catalog row whose payload was pruned (``gc --replays``)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS artifacts (
@@ -172,8 +78,8 @@ class Store:
         """Remove half-written files left by writers that have died (their pid is in the name)."""
         n = 0
         for f in list((self.root / "tmp").iterdir()) + list((self.root / "checkpoints").glob("*.tmp")):
-            try:
-                pid = int(f.name.split(".")[1])
+            try:  # payloads: <key>.<pid>.<ns><ext>; checkpoints: <name>.<pid>.tmp
+                pid = int(f.name.split(".")[1 if f.parent.name == "tmp" else -2])
                 os.kill(pid, 0)
                 continue  # its writer is still alive (another run in this store)
             except (IndexError, ValueError, ProcessLookupError):
@@ -198,7 +104,14 @@ class Store:
         return ArtifactRef(*row) if row else None
 
     def meta(self, key: str) -> dict[str, Any]:
-        row = self._db.execute("SELECT meta FROM artifacts WHERE key=?", (key,)).fetchone()
+        return self._json_column("meta", key)
+
+    def config(self, key: str) -> dict[str, Any]:
+        """The config the artifact was committed with (its producing job's config and identity)."""
+        return self._json_column("config", key)
+
+    def _json_column(self, column: str, key: str) -> dict[str, Any]:
+        row = self._db.execute(f"SELECT {column} FROM artifacts WHERE key=?", (key,)).fetchone()
         if row is None:
             raise StoreError(f"no artifact with key {key}")
         return json.loads(row[0])
@@ -208,11 +121,15 @@ class Store:
         ref = self.ref(key)
         if ref is None or ref.format == PRUNED:
             return None
-        path = self.root / ref.path
-        if path.exists() and path.stat().st_size == ref.bytes and _sha256(path) == ref.sha256:
+        if self.intact(ref):
             return ref
         self.quarantine(ref)
         return None
+
+    def intact(self, ref: ArtifactRef) -> bool:
+        """Whether the payload exists and matches its size and checksum (changes nothing)."""
+        path = self.root / ref.path
+        return path.exists() and path.stat().st_size == ref.bytes and sha256_of(path) == ref.sha256
 
     def quarantine(self, ref: ArtifactRef) -> None:
         path = self.root / ref.path
@@ -252,8 +169,15 @@ class Store:
         self._db.execute("UPDATE runs SET status=? WHERE name=?", (status, name))
 
     def add_ref(self, run: str, key: str, stage: str, edge: str, round_: int, wall_seconds: float) -> None:
-        self._db.execute("INSERT OR REPLACE INTO refs VALUES (?,?,?,?,?,?)",
+        """Record that ``run`` used ``key``; a ref that already points at the same key keeps its wall
+        clock, so re-running a finished run changes no table."""
+        self._db.execute("INSERT INTO refs VALUES (?,?,?,?,?,?) ON CONFLICT (run, stage, edge, round) DO UPDATE "
+                         "SET key = excluded.key, wall_seconds = excluded.wall_seconds WHERE refs.key != excluded.key",
                          (run, key, stage, edge, round_, wall_seconds))
+
+    def ref_wall(self, run: str, key: str) -> float:
+        row = self._db.execute("SELECT MAX(wall_seconds) FROM refs WHERE run=? AND key=?", (run, key)).fetchone()
+        return float(row[0]) if row and row[0] is not None else float("nan")
 
     def run_refs(self, run: str) -> pd.DataFrame:
         return pd.read_sql_query("SELECT * FROM refs WHERE run=? ORDER BY round, stage, edge", self._db,
@@ -277,18 +201,20 @@ class Store:
         return pd.read_sql_query("SELECT key, kind, path, bytes FROM artifacts WHERE key NOT IN "
                                  "(SELECT DISTINCT key FROM refs) ORDER BY kind, key", self._db)
 
-    def stale_replays(self) -> pd.DataFrame:
-        """Replay buffers that every run referencing them has a newer round of (for ``gc --replays``).
-
-        Only the newest buffer of each run's edge is needed to go on training; older ones only
-        let an earlier round be re-run.
-        """
+    def superseded(self, kinds: Iterable[str]) -> pd.DataFrame:
+        """Artifacts of ``kinds`` that every run referencing them has a newer round of, for the same
+        edge (for ``gc --replays``): only the newest is needed to go on; older ones only let an
+        earlier round be re-run."""
+        kinds = list(kinds)
+        if not kinds:
+            return pd.DataFrame(columns=["key", "kind", "path", "bytes"])
+        marks = ",".join("?" * len(kinds))
         return pd.read_sql_query(
-            "SELECT key, kind, path, bytes FROM artifacts a WHERE kind = 'replay' AND format != ? AND NOT EXISTS ("
+            f"SELECT key, kind, path, bytes FROM artifacts a WHERE kind IN ({marks}) AND format != ? AND NOT EXISTS ("
             " SELECT 1 FROM refs r WHERE r.key = a.key AND NOT EXISTS ("
-            "  SELECT 1 FROM refs n WHERE n.run = r.run AND n.stage = 'replay' AND n.edge = r.edge"
+            "  SELECT 1 FROM refs n WHERE n.run = r.run AND n.stage = a.kind AND n.edge = r.edge"
             "  AND n.round > r.round))"
-            " AND EXISTS (SELECT 1 FROM refs r WHERE r.key = a.key) ORDER BY key", self._db, params=(PRUNED,))
+            " AND EXISTS (SELECT 1 FROM refs r WHERE r.key = a.key) ORDER BY key", self._db, params=(*kinds, PRUNED))
 
     def prune(self, keys: Iterable[str]) -> None:
         """Remove payloads but keep their catalog rows, marked pruned: the jobs that made them stay done."""
@@ -309,39 +235,23 @@ class Store:
                 (self.root / ref.path).unlink(missing_ok=True)
                 self._db.execute("DELETE FROM artifacts WHERE key=?", (key,))
 
-    # ------------------------------------------------------------------ tables
-    TABLES = ("evaluations", "adp", "plans", "distributions", "jobs", "catalog", "runs")
+    def refs(self, stage: str, run: str | None = None) -> pd.DataFrame:
+        """The refs of one stage (of one run, or of every run): run, key, round, edge, wall_seconds."""
+        q = "SELECT run, key, round, edge, wall_seconds FROM refs WHERE stage=?" + (" AND run=?" if run else "")
+        return pd.read_sql_query(q + " ORDER BY run, round, edge", self._db, params=(stage, run) if run else (stage,))
 
-    def table(self, name: str, run: str | None = None) -> pd.DataFrame:
-        """A results table as a pandas DataFrame (see docs/TABLES.md)."""
-        if name == "runs":
-            return pd.read_sql_query("SELECT name AS run, task_name AS task, seed, status, created, options_from "
-                                     "FROM runs ORDER BY created", self._db)
-        if name == "catalog":
-            q = ("SELECT r.run, r.stage, r.edge, r.round, a.kind, a.key, a.format, a.path, a.bytes, a.sha256,"
-                 " a.created, a.parents, a.meta FROM refs r JOIN artifacts a ON a.key = r.key")
-            return pd.read_sql_query(q + (" WHERE r.run=?" if run else "") + " ORDER BY r.run, r.round",
-                                     self._db, params=(run,) if run else ())
-        if name == "jobs":
-            return self._jobs_table(run)
-        stage = {"evaluations": "evaluate", "adp": "estimate", "plans": "plan", "distributions": "collect"}.get(name)
-        if stage is None:
-            raise StoreError(f"unknown table {name!r}; tables are {', '.join(self.TABLES)}")
-        q = "SELECT run, key, round, wall_seconds FROM refs WHERE stage=?" + (" AND run=?" if run else "")
-        refs = pd.read_sql_query(q + " ORDER BY run, round", self._db, params=(stage, run) if run else (stage,))
-        frames = []
-        for row in refs.itertuples():
-            df = self.read(row.key)
-            assert isinstance(df, pd.DataFrame)
-            df.insert(0, "run", row.run)
-            if "iteration" not in df:
-                df.insert(1, "iteration", row.round)
-            if name == "evaluations":
-                df["wall_seconds"] = row.wall_seconds
-            frames.append(df)
-        return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=["run", "iteration"])
+    def runs_table(self) -> pd.DataFrame:
+        return pd.read_sql_query("SELECT name AS run, task_name AS task, seed, status, created, options_from "
+                                 "FROM runs ORDER BY created", self._db)
 
-    def _jobs_table(self, run: str | None) -> pd.DataFrame:
+    def catalog_table(self, run: str | None = None) -> pd.DataFrame:
+        q = ("SELECT r.run, r.stage, r.edge, r.round, a.kind, a.key, a.format, a.path, a.bytes, a.sha256,"
+             " a.created, a.parents, a.meta FROM refs r JOIN artifacts a ON a.key = r.key")
+        return pd.read_sql_query(q + (" WHERE r.run=?" if run else "") + " ORDER BY r.run, r.round",
+                                 self._db, params=(run,) if run else ())
+
+    def jobs_table(self, run: str | None = None) -> pd.DataFrame:
+        """Every execution attempt (of one run, or of every run), from the job log."""
         runs = [run] if run else [p.name for p in (self.root / "runs").iterdir() if p.is_dir()]
         files = sorted(f for r in runs for f in (self.root / "runs" / r / "jobs").glob("*.parquet"))
         if not files:
@@ -349,8 +259,3 @@ class Store:
                                          "end", "seconds", "samples", "worker_pid", "error"])
         df = pa.concat_tables([pq.read_table(f) for f in files]).to_pandas()
         return df.sort_values(["start", "run"], ignore_index=True)
-
-
-def open_store(path: str | Path = "artifacts", create: bool = False) -> Store:
-    """Open an existing store (``create=True`` makes a new one)."""
-    return Store(path, create=create)

@@ -11,15 +11,19 @@ import pandas as pd
 import pytest
 import torch
 
-from avi_orch import ant_stages, open_store
-from avi_orch.pipeline import AAVI, prepare_run
+from avi_orch import Store, open_store
+from avi_orch.families import FAMILIES
+from avi_orch.graph import AAVI
+from avi_orch.learners import LEARNERS
+from avi_orch.learners.td3 import TD3Learner
+from avi_orch.runs import prepare_run, prunable_kinds
 from avi_orch.scheduler import Scheduler, process_pool
-from avi_orch.stages import JobSpec, checkpoint_path, execute
-from avi_orch.store import Store, read_payload
+from avi_orch.stages import STAGES, JobSpec, execute
+from avi_orch.store import read_payload
 from avi_orch.task import TaskError, load_task, parse_task
 
-from .conftest import JOBS
-from .test_resume import cli, run_cli, wait_for
+from ..conftest import JOBS
+from ..test_resume import cli, run_cli, wait_for
 
 SMOKE = JOBS / "ant_maze_smoke.toml"
 
@@ -84,7 +88,8 @@ def test_an_option_is_the_actor_and_loads_with_weights_only(smoke_run):
     key = store.run_refs("smoke").query("stage == 'train'").key.iloc[0]
     ref = store.ref(key)
     state = torch.load(root / ref.path, weights_only=True)
-    act = ant_stages.actor_of(state)
+    problem = FAMILIES.get("ant").problem(load_task(SMOKE).problem())
+    act = LEARNERS.get("td3").actor(state, problem)
     a = act(np.zeros((5, 30)))
     assert a.shape == (5, 8) and np.all(np.abs(a) <= 30)
 
@@ -93,14 +98,18 @@ def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, mon
     task = load_task(SMOKE)
     config = {"problem": task.problem(), "seed": 0, "source": 0, "target": 1, "round": 1, "start_sampling": "centre",
               "learner": {**task.learner.__dict__, "hidden": list(task.learner.hidden), "steps": 400}}
-    spec = JobSpec("train", "cd" * 16, str(tmp_path), config, {"policy": None, "replay": None, "distribution": None},
-                   checkpoint_steps=100)
+    spec = JobSpec("train", "cd" * 16, "cd" * 16, str(tmp_path), config,
+                   {"policy": None, "replay": None, "distribution": None}, "ant", "td3", checkpoint_steps=100)
     first = execute(spec)
     assert first.ref is not None, first.error
     assert not any((tmp_path / "checkpoints").iterdir())  # removed once the output exists
-    uninterrupted, replay_a = read_payload(tmp_path, first.ref), read_payload(tmp_path, first.companions[0])
+    companions = {ref.kind: ref for ref in first.companions}
+    uninterrupted, replay_a = read_payload(tmp_path, first.ref), read_payload(tmp_path, companions["replay"])
+    stats_a = read_payload(tmp_path, companions["training"])
+    assert stats_a["steps"].iloc[-1] == first.meta["samples"] and stats_a["episode"].tolist() == \
+        list(range(1, first.meta["episodes"] + 1))  # one statistics row per training episode
 
-    real_save, calls = ant_stages.save_checkpoint, []
+    real_save, calls = TD3Learner._save, []
 
     def save_then_die(*args):
         real_save(*args)
@@ -108,17 +117,19 @@ def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, mon
         if len(calls) == 2:
             raise KeyboardInterrupt  # the job dies right after its second checkpoint (≥ 200 steps)
 
-    monkeypatch.setattr(ant_stages, "save_checkpoint", save_then_die)
+    monkeypatch.setattr(TD3Learner, "_save", staticmethod(save_then_die))
     with pytest.raises(KeyboardInterrupt):
-        ant_stages.train(spec)
-    assert checkpoint_path(spec).exists() and checkpoint_path(spec).with_suffix(".replay.npz").exists()
-    progress = json.loads(ant_stages.progress_path(spec).read_text())
-    assert progress["total"] == 400 and 0 < progress["steps"] < 400  # what the coordinator shows per job
-    monkeypatch.setattr(ant_stages, "save_checkpoint", real_save)
+        STAGES["train"].run(spec)
+    assert spec.checkpoint.with_suffix(".pt").exists() and spec.checkpoint.with_suffix(".replay.npz").exists()
+    progress = json.loads(spec.progress_file.read_text())
+    assert progress["total"] == 400 and 0 < progress["done"] < 400  # what the coordinator shows per job
+    monkeypatch.setattr(TD3Learner, "_save", staticmethod(real_save))
     second = execute(spec)
     assert 200 <= second.meta["resumed_from_step"] < 400
     assert second.meta["samples"] == first.meta["samples"]
-    resumed, replay_b = read_payload(tmp_path, second.ref), read_payload(tmp_path, second.companions[0])
+    companions = {ref.kind: ref for ref in second.companions}
+    resumed, replay_b = read_payload(tmp_path, second.ref), read_payload(tmp_path, companions["replay"])
+    pd.testing.assert_frame_equal(stats_a, read_payload(tmp_path, companions["training"]))
     for part in ("actor", "critics", "actor_target", "critics_target"):
         for k, v in uninterrupted[part].items():
             assert torch.equal(v, resumed[part][k]), (part, k)
@@ -155,7 +166,8 @@ def test_ant_task_errors_name_the_field():
     base = SMOKE.read_text()
     cases = {
         ('maze = "AntMaze"', 'maze = "AntHill"'): "env.maze",
-        ('kind = "td3"', 'kind = "ars"'): "learner.kind",
+        ('kind = "td3"', 'kind = "sac"'): "learner.kind",
+        ('kind = "td3"', 'kind = "ars"'): "learner.batch_size",  # ARS runs on the ant, but has no batch size
         ("steps = 300", "steps = 0"): "learner.steps",
         ('algorithm = "a-avi"', 'algorithm = "r-avi"'): "algorithm",
         ("hidden = [32, 32]", "hidden = [32]"): "learner.hidden",
@@ -176,7 +188,7 @@ def test_gc_replays_keeps_the_newest_buffer_per_edge_and_the_run_stays_done(smok
     store = Store(copy)
     refs = store.run_refs("smoke")
     replays = refs[refs.stage == "replay"]
-    stale = store.stale_replays()
+    stale = store.superseded(prunable_kinds())
     assert set(stale.key) == set(replays[replays["round"] == 1].key)  # round 2's buffers are the newest
     store.prune(stale.key)
     assert all(store.pruned(k) and not (copy / store.ref(k).path).exists() for k in stale.key)

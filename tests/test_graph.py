@@ -1,11 +1,11 @@
-"""End to end through the real process pool on the 2×2 rooms task with small budgets."""
+"""The job graph end to end through the real process pool on the 2×2 rooms task with small budgets."""
 
 import pandas as pd
 
-from avi_orch import open_store
-from avi_orch.pipeline import AAVI, prepare_run
+from avi_orch import Store, open_store
+from avi_orch.graph import AAVI
+from avi_orch.runs import prepare_run
 from avi_orch.scheduler import Scheduler, process_pool
-from avi_orch.store import Store
 from avi_orch.task import parse_task
 
 

@@ -1,0 +1,195 @@
+"""What an environment family gives the pipeline: the interface every family implements.
+
+A *family* (rooms, ant, ...) turns the environment-specific tables of a task file into a
+``Problem`` spec (plain JSON data, part of every job's identity), and rebuilds a ``Problem`` from
+that spec inside a worker. A ``Problem`` owns everything the stages and the learners need to run
+options in the environment:
+
+* the regions, the edges (the options) and the horizons;
+* start samplers for a region while its start distribution D holds no states;
+* ``option_rollouts``: B episodes of one option in its edge's training/estimation environment
+  (facts §3.2), all advancing together;
+* ``task_rollouts``: the hierarchical policy in the final task (facts §4.5);
+* ``edge_env``: the same per-edge environment one transition at a time, for off-policy learners.
+
+The learners see options through ``Actor``: a batched callable from observations to actions.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
+
+from avi_orch.regions import Edges, RegionSet
+
+if TYPE_CHECKING:
+    from avi_orch.task import Task
+
+
+class Actor(Protocol):
+    """Actions for observations ``obs`` (n, obs_dim). ``rows`` says which rollouts of the batch the
+    observations belong to (None: all of them, in order), for policies that differ per rollout
+    (ARS's perturbations)."""
+
+    def __call__(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray: ...
+
+
+StartSampler = Callable[[int, np.random.Generator], np.ndarray]
+
+
+@dataclass
+class OptionRollouts:
+    final_states: np.ndarray  # (B, state_dim): what D stores (a position, a full observation)
+    steps: np.ndarray  # (B,) transitions in each rollout
+    final_region: np.ndarray  # (B,) region of the final state; NONE after a crash (Q4 fix)
+    crashed: np.ndarray  # (B,)
+    closest: np.ndarray  # (B,) max over pre-action states of -‖xy - centre(target)‖ (Q7, as the code)
+    visited: np.ndarray  # (n, obs_dim) all pre-action observations, for an observation normaliser
+
+    @property
+    def total_steps(self) -> int:
+        return int(self.steps.sum())
+
+
+@dataclass
+class TaskRollouts:
+    reached: np.ndarray  # (B,) goal entered without a collision within the horizon
+    steps: np.ndarray  # (B,) steps taken; the goal is entered on the last one when reached
+    crashed: np.ndarray
+    trajectories: np.ndarray | None = None  # (T+1, B, 2) positions when recorded
+
+    def discounted_return(self, gamma: float) -> np.ndarray:
+        """Reward 1 on the step that enters the goal (paper's R ∈ [0, 1])."""
+        return np.where(self.reached, gamma ** (self.steps - 1), 0.0)
+
+
+def act_each(actors: list[Actor], which: np.ndarray, obs: np.ndarray, act_dim: int) -> np.ndarray:
+    """Actions when observation i runs ``actors[which[i]]``: one batched call per distinct actor."""
+    actions = np.zeros((len(obs), act_dim))
+    for p in np.unique(which):
+        mask = which == p
+        actions[mask] = actors[p](obs[mask])
+    return actions
+
+
+def distance_reward(obs: np.ndarray, centre: np.ndarray) -> float:
+    """The edge MDP's shaped reward (facts §3.2): minus the xy distance to the target region's centre."""
+    return -float(np.linalg.norm(obs[:2] - centre))
+
+
+class EdgeEnv(Protocol):
+    """One edge's training MDP (facts §3.2) for a batch of episodes, one transition at a time.
+
+    The episode ends on entering any region other than ``source`` (success if it is ``target``), on
+    a collision (a failure), or after ``max_steps + 1`` steps.
+    """
+
+    source: int
+    target: int
+    target_centre: np.ndarray
+    max_steps: int
+
+    def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...
+    def observe(self, state: np.ndarray, t: int) -> np.ndarray: ...
+    def step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, bool]: ...
+    def region(self, obs: np.ndarray) -> int: ...
+    def reward(self, obs: np.ndarray) -> float: ...
+
+
+class Problem(ABC):
+    """The environment, regions and graph a job works in, rebuilt from its spec."""
+
+    obs_dim: int  # what a policy observes
+    state_dim: int  # what a start distribution D stores per state
+    action_scale: np.ndarray  # actions lie in [-action_scale, action_scale]
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        self.regions = RegionSet.from_list(spec["regions"], initial=spec["initial"], goal=spec["goal"],
+                                           centre_side=spec.get("centre_side", 1.0))
+        self.edges: Edges = spec["edges"]
+        self.gamma: float = spec["gamma"]
+        self.horizon: int = spec["horizon"]
+        self.option_horizon: int = spec["option_horizon"]
+        self.options = [(q, j, t) for q, out in enumerate(self.edges) for j, t in enumerate(out)]
+
+    @property
+    def act_dim(self) -> int:
+        return len(self.action_scale)
+
+    @abstractmethod
+    def initial_starts(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:
+        """The region's own start sampler: the plan walk's and the evaluation's starts (facts §1.10)."""
+
+    def default_starts(self, region: int, n: int, rng: np.random.Generator, mode: str) -> np.ndarray:
+        """Start states of a region whose D holds none (``mode``: ``avi.start_sampling``)."""
+        return self.initial_starts(region, n, rng)
+
+    @abstractmethod
+    def option_rollouts(self, source: int, target: int, actor: Actor, starts: np.ndarray,
+                        rng: np.random.Generator, keep_visited: bool = False,
+                        include_final: bool = False) -> OptionRollouts:
+        """B = len(starts) episodes of one option in its edge's environment, stepped together."""
+
+    @abstractmethod
+    def task_rollouts(self, actors: list[Actor], choice: np.ndarray, starts: np.ndarray,
+                      rng: np.random.Generator, record: bool = False) -> TaskRollouts:
+        """The hierarchical policy: ``choice[q]`` indexes ``actors`` for region q's option (-1: none)."""
+
+    @abstractmethod
+    def edge_env(self, source: int, target: int, penalty: float = 0.0) -> EdgeEnv:
+        """Edge source → target's training MDP, one transition at a time; ``penalty`` weighs the
+        family's shaping penalty where it has one (AntPush: the block pushed the wrong way)."""
+
+
+class StartStates:
+    """Sampling start states from D_q (facts §4.1): uniform over stored states, else the region's sampler."""
+
+    def __init__(self, problem: Problem, states: dict[int, np.ndarray], mode: str) -> None:
+        self.problem, self.states, self.mode = problem, states, mode
+
+    def sampler(self, region: int) -> StartSampler:
+        stored = self.states.get(region)
+
+        def sample(n: int, rng: np.random.Generator) -> np.ndarray:
+            if stored is not None and len(stored):
+                return stored[rng.integers(len(stored), size=n)]
+            return self.problem.default_starts(region, n, rng, self.mode)
+
+        return sample
+
+
+@dataclass(frozen=True)
+class EnvSection:
+    """The family-specific part of a parsed task: the problem's environment, regions and graph."""
+
+    env: Any  # the family's own description (a rooms ``Layout``, an ant maze name)
+    regions: RegionSet
+    edges: Edges
+    horizon: int
+    option_horizon: int
+    gamma: float
+
+
+class Family(ABC):
+    """An environment family: task sections in, problems out. Register one in ``avi_orch.families``."""
+
+    name: ClassVar[str]
+    default_learner: ClassVar[str]
+    algorithms: ClassVar[tuple[str, ...]] = ("a-avi", "r-avi")
+    map_module: ClassVar[str]  # module with ``draw_map(store, run, task, out, iteration, trajectories)``
+
+    @abstractmethod
+    def parse(self, raw: dict[str, Any]) -> EnvSection:
+        """The ``[env]``, ``[regions]`` and ``[edges]`` tables of a task file, validated (``ConfigError``)."""
+
+    @abstractmethod
+    def problem_spec(self, task: Task) -> dict[str, Any]:
+        """What every job's environment depends on, as plain data (part of every job's identity)."""
+
+    @abstractmethod
+    def problem(self, spec: dict[str, Any]) -> Problem:
+        """The ``Problem`` of a spec (called in workers; cached per process by the stages)."""

@@ -1,0 +1,327 @@
+"""The rooms family (facts §1-2): a grid of rooms with doors, regions over the 2-D position.
+
+Task tables: ``[env]`` (``layout``, horizons, ``gamma``), ``[regions]`` (doorways, room centres,
+full rooms, random squares or an explicit list) and ``[edges]`` (derived from the room graph,
+k-nearest or explicit); docs/TASKS.md documents every key. The state is the position; a policy
+observes it as it is. Rollouts advance every episode of the batch each step (a finished one keeps
+its state): at these batch sizes masking is cheaper than gathering the live rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from avi_orch.config import ConfigError, build, check_keys, check_number, setting
+from avi_orch.envs.layouts import Layout, LayoutError, builtin_layout
+from avi_orch.envs.rooms import ACTION_HIGH, RoomsGeometry
+from avi_orch.families.base import (
+    Actor,
+    EnvSection,
+    Family,
+    OptionRollouts,
+    Problem,
+    TaskRollouts,
+    act_each,
+    distance_reward,
+)
+from avi_orch.regions import (
+    NONE,
+    Edges,
+    RegionError,
+    RegionSet,
+    doorway_edges,
+    doorway_regions,
+    nearest_edges,
+    random_regions,
+    room_edges,
+    room_regions,
+)
+
+if TYPE_CHECKING:
+    from avi_orch.task import Task
+
+REGION_KINDS = ("doorways", "room-centers", "full-rooms", "random", "explicit")
+EDGE_KINDS = ("derived", "k-nearest", "explicit")
+
+
+@dataclass(frozen=True)
+class RoomsEnvConfig:
+    """``[env]`` of a rooms task (``layout`` is parsed on its own: a name or a table)."""
+
+    kind: str = setting("rooms", "`\"rooms\"` (§1), or `\"ant\"` for the MuJoCo ant mazes.")
+    horizon: int = setting(250, "Final-task step limit: an episode lasts at most `horizon + 1` steps (Q6).", gt=0)
+    option_horizon: int = setting(20, "Option step limit when training, estimating and walking the plan "
+                                      "(`option_horizon + 1` steps, Q6).", gt=0)
+    gamma: float = setting(0.99, "Discount of the ADP, the evaluation return and the ARS objective's bonus.",
+                           gt=0, lt=1)
+
+
+@dataclass(frozen=True)
+class RandomRegionsConfig:
+    n: int = setting(20, "Number of random squares.", gt=0)
+    size: float = setting(0.0, "Side of each square (0: the layout's wall thickness).", ge=0)
+    seed: int = setting(0, "Seed of the region layout itself (independent of the task seed).", ge=0)
+    free_space: bool = setting(True, "Redraw a square unless it lies entirely in free space.")
+
+
+class RoomsProblem(Problem):
+    state_dim = obs_dim = 2
+    action_scale = ACTION_HIGH
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        super().__init__(spec)
+        self.layout = Layout.from_dict({k: v for k, v in spec["layout"].items() if k != "name"})
+        self.geometry = RoomsGeometry(self.layout)
+
+    def initial_starts(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:
+        return self.regions.sample_centre(region, n, rng)
+
+    def default_starts(self, region: int, n: int, rng: np.random.Generator, mode: str) -> np.ndarray:
+        return self.regions.sample(region, n, rng, mode)
+
+    def option_rollouts(self, source: int, target: int, actor: Actor, starts: np.ndarray,
+                        rng: np.random.Generator, keep_visited: bool = False,
+                        include_final: bool = False) -> OptionRollouts:
+        """An episode ends on entering any region other than ``source``, on a collision, or after
+        ``option_horizon + 1`` moves (the reference's counter, Q6). ``include_final`` also counts the
+        final state in ``closest`` (the reference does not, Q7)."""
+        geometry, regions = self.geometry, self.regions
+        target_centre = regions.regions[target].centre
+        b = len(starts)
+        s = starts.astype(float, copy=True)
+        alive = np.ones(b, dtype=bool)
+        crashed = np.zeros(b, dtype=bool)
+        steps = np.zeros(b, dtype=np.int64)
+        closest = np.full(b, -np.inf)
+        visited = []
+        for _ in range(self.option_horizon + 1):
+            np.maximum(closest, -np.linalg.norm(s - target_centre, axis=1), out=closest, where=alive)
+            if keep_visited:
+                visited.append(s[alive])
+            s2, blocked = geometry.step(s, actor(s))
+            s = np.where(alive[:, None], s2, s)
+            region = regions.locate(s)
+            steps += alive
+            crashed |= alive & blocked
+            alive &= ~blocked & ((region == source) | (region == NONE))
+            if not alive.any():
+                break
+        if include_final:
+            np.maximum(closest, -np.linalg.norm(s - target_centre, axis=1), out=closest)
+        final_region = np.where(crashed, NONE, region)  # region of the final states, from the last step
+        return OptionRollouts(s, steps, final_region, crashed, closest,
+                              np.concatenate(visited) if keep_visited else np.empty((0, s.shape[1])))
+
+    def task_rollouts(self, actors: list[Actor], choice: np.ndarray, starts: np.ndarray,
+                      rng: np.random.Generator, record: bool = False) -> TaskRollouts:
+        """Inside a region with a chosen option the agent switches to it; in between regions it keeps
+        running its current option. No per-option time limit applies here (Q21)."""
+        geometry, regions = self.geometry, self.regions
+        b = len(starts)
+        s = starts.astype(float, copy=True)
+        current = np.full(b, -1)
+        alive = np.ones(b, dtype=bool)
+        reached = np.zeros(b, dtype=bool)
+        crashed = np.zeros(b, dtype=bool)
+        steps = np.zeros(b, dtype=np.int64)
+        path = [s.copy()] if record else None
+        region = regions.locate(s)
+        for _ in range(self.horizon + 1):
+            chosen = np.where(region >= 0, choice[np.maximum(region, 0)], -1)
+            current = np.where(chosen >= 0, chosen, current)
+            moving = alive & (current >= 0)
+            actions = np.zeros_like(s)
+            if moving.any():
+                actions[moving] = act_each(actors, current[moving], s[moving], self.act_dim)
+            s2, blocked = geometry.step(s, actions)
+            s = np.where(alive[:, None], s2, s)
+            new_region = regions.locate(s)
+            steps += alive
+            crashed |= alive & blocked
+            reached |= alive & ~blocked & (new_region == regions.goal) & (region != regions.goal)
+            alive &= ~blocked & ~reached
+            region = new_region
+            if path is not None:
+                path.append(s.copy())
+            if not alive.any():
+                break
+        return TaskRollouts(reached, steps, crashed, np.stack(path) if path is not None else None)
+
+    def edge_env(self, source: int, target: int, penalty: float = 0.0) -> RoomsEdgeEnv:
+        return RoomsEdgeEnv(self, source, target)
+
+
+class RoomsEdgeEnv:
+    """An edge's training MDP in the rooms, one transition at a time: observation = position,
+    reward −‖s − centre(target)‖, a collision ends the episode as a failure."""
+
+    def __init__(self, problem: RoomsProblem, source: int, target: int) -> None:
+        self.problem, self.source, self.target = problem, source, target
+        self.max_steps = problem.option_horizon
+        self.target_centre = problem.regions.regions[target].centre
+
+    def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return np.atleast_2d(starts).astype(float, copy=True)
+
+    def observe(self, state: np.ndarray, t: int) -> np.ndarray:
+        return state
+
+    def step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, bool]:
+        s2, blocked = self.problem.geometry.step(state, actions)
+        return s2, bool(blocked[0])
+
+    def region(self, obs: np.ndarray) -> int:
+        return int(self.problem.regions.locate(obs[None])[0])
+
+    def reward(self, obs: np.ndarray) -> float:
+        return distance_reward(obs, self.target_centre)
+
+
+class RoomsFamily(Family):
+    name = "rooms"
+    default_learner = "ars"
+    map_module = "avi_orch.families.rooms_map"
+
+    def parse(self, raw: dict[str, Any]) -> EnvSection:
+        env = dict(check_keys(raw.get("env", {}), "env.", {"kind", "layout", "horizon", "gamma",
+                                                           "option_horizon"}))
+        layout = _layout(env.pop("layout", "nine-rooms"))
+        numbers = build(RoomsEnvConfig, env, "env.")
+        region_spec = check_keys(raw.get("regions", {}), "regions.", {"kind", "initial", "goal", "centre_side",
+                                                                      "n", "size", "seed", "free_space", "list"})
+        try:
+            regions = _regions(region_spec, layout)
+        except RegionError as exc:
+            field_ = "regions.initial/goal" if "no region named" in str(exc) else "regions"
+            raise ConfigError(f"{field_}: {exc}") from None
+        if regions.initial == regions.goal:
+            raise ConfigError("regions.goal: the goal region must differ from the initial region")
+        overlap = regions.interiors_overlap()
+        if overlap:
+            raise ConfigError(f"regions: {overlap[0]} and {overlap[1]} overlap; regions may touch but not overlap")
+        try:
+            edges = _edges(check_keys(raw.get("edges", {}), "edges.", {"kind", "k", "list"}),
+                           region_spec.get("kind", "doorways"), layout, regions)
+        except RegionError as exc:
+            raise ConfigError(f"edges: {exc}") from None
+        return EnvSection(layout, regions, edges, numbers.horizon, numbers.option_horizon, float(numbers.gamma))
+
+    def problem_spec(self, task: Task) -> dict[str, Any]:
+        return {
+            "layout": task.env.to_dict() | {"name": None},  # the layout's name is a label, not identity
+            "regions": task.regions.to_list(),
+            "initial": task.initial,
+            "goal": task.goal,
+            "centre_side": task.regions.centre_side,
+            "edges": task.edges,
+            "gamma": task.gamma,
+            "horizon": task.horizon,
+            "option_horizon": task.option_horizon,
+        }
+
+    def problem(self, spec: dict[str, Any]) -> RoomsProblem:
+        return RoomsProblem(spec)
+
+
+def _layout(value: Any) -> Layout:
+    try:
+        if isinstance(value, str):
+            return builtin_layout(value)
+        if isinstance(value, dict):
+            return Layout.from_dict(value)
+    except LayoutError as exc:
+        raise ConfigError(str(exc)) from None
+    raise ConfigError(f"env.layout: a built-in layout name or an [env.layout] table (got {value!r})")
+
+
+def _regions(spec: dict[str, Any], layout: Layout) -> RegionSet:
+    kind = spec.get("kind", "doorways")
+    common = {"kind", "initial", "goal", "centre_side"}
+    if kind in ("doorways", "room-centers", "full-rooms"):
+        check_keys(spec, "regions.", common)
+        rs = doorway_regions(layout) if kind == "doorways" else room_regions(layout, kind)
+    elif kind == "random":
+        check_keys(spec, "regions.", common | {"n", "size", "seed", "free_space"})
+        extra = {k: spec[k] for k in ("n", "size", "seed", "free_space") if k in spec}
+        cfg = build(RandomRegionsConfig, extra, "regions.")
+        rs = random_regions(layout, cfg.n, float(cfg.size or layout.wall), cfg.seed, cfg.free_space)
+    elif kind == "explicit":
+        check_keys(spec, "regions.", common | {"list"})
+        rs = RegionSet.from_list(_explicit_regions(spec.get("list")))
+    else:
+        raise ConfigError(f"regions.kind: unknown kind {kind!r}; choose one of {', '.join(REGION_KINDS)}")
+    for key in ("initial", "goal"):
+        if key in spec and not isinstance(spec[key], str):
+            raise ConfigError(f"regions.{key}: a region name, e.g. \"{rs.names[0]}\" (got {spec[key]!r})")
+    initial = rs.index(spec["initial"]) if "initial" in spec else 0
+    goal = rs.index(spec["goal"]) if "goal" in spec else len(rs) - 1
+    side = check_number(spec.get("centre_side", 1.0), "regions.centre_side", {"gt": 0}, whole=False)
+    return RegionSet(rs.regions, initial=initial, goal=goal, centre_side=float(side))
+
+
+def _explicit_regions(items: Any) -> list[dict[str, Any]]:
+    if not isinstance(items, list) or not items:
+        raise ConfigError("regions.list: give at least two [[regions.list]] entries with name, low and high")
+    for i, item in enumerate(items):
+        where = f"regions.list[{i}]"
+        check_keys(item, f"{where}.", {"name", "low", "high", "dims"})
+        for k in ("name", "low", "high"):
+            if k not in item:
+                raise ConfigError(f"{where}.{k}: missing")
+        if not isinstance(item["name"], str) or not item["name"]:
+            raise ConfigError(f"{where}.name: a non-empty string")
+        dims = item.get("dims", [0, 1])
+        if dims != [0, 1]:
+            raise ConfigError(f"{where}.dims: rooms regions are boxes over the position, dims = [0, 1]")
+        for k in ("low", "high"):
+            if not isinstance(item[k], list) or len(item[k]) != 2:
+                raise ConfigError(f"{where}.{k}: two numbers [s0, s1] (got {item[k]!r})")
+            for j, v in enumerate(item[k]):
+                check_number(v, f"{where}.{k}[{j}]", {}, whole=False)
+        if any(h < lo for lo, h in zip(item["low"], item["high"], strict=True)):
+            raise ConfigError(f"{where} ({item['name']}): high must be >= low on every dimension")
+    return items
+
+
+def _edges(spec: dict[str, Any], region_kind: str, layout: Layout, regions: RegionSet) -> Edges:
+    kind = spec.get("kind", "k-nearest" if region_kind in ("random", "explicit") else "derived")
+    if kind == "derived":
+        check_keys(spec, "edges.", {"kind"})
+        if region_kind == "doorways":
+            return doorway_edges(layout, regions)
+        if region_kind in ("room-centers", "full-rooms"):
+            return room_edges(layout, regions)
+        raise ConfigError(f"edges.kind: 'derived' needs doorway or room regions, not {region_kind!r}; "
+                          "use 'k-nearest' or 'explicit'")
+    if kind == "k-nearest":
+        check_keys(spec, "edges.", {"kind", "k"})
+        k = check_number(spec.get("k", 7), "edges.k", {"gt": 0}, whole=True)
+        return nearest_edges(regions, int(k))
+    if kind == "explicit":
+        return explicit_edges(spec, regions)
+    raise ConfigError(f"edges.kind: unknown kind {kind!r}; choose one of {', '.join(EDGE_KINDS)}")
+
+
+def explicit_edges(spec: dict[str, Any], regions: RegionSet) -> Edges:
+    """``[edges] kind = "explicit"``: exactly the listed ``["from", "to"]`` pairs, in order."""
+    check_keys(spec, "edges.", {"kind", "list"})
+    pairs = spec.get("list", [])
+    if not isinstance(pairs, list):
+        raise ConfigError(f"edges.list: a list of [\"from-region\", \"to-region\"] pairs (got {pairs!r})")
+    edges: Edges = [[] for _ in regions.regions]
+    for i, pair in enumerate(pairs):
+        if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(n, str) for n in pair)):
+            raise ConfigError(f"edges.list[{i}]: each edge is [\"from-region\", \"to-region\"]")
+        for name in pair:
+            if name not in regions.names:
+                raise ConfigError(f"edges.list[{i}]: region {name!r} does not exist; regions are {regions.names}")
+        q, t = regions.index(pair[0]), regions.index(pair[1])
+        if q == t:
+            raise ConfigError(f"edges.list[{i}]: an edge must join two different regions")
+        if t in edges[q]:
+            raise ConfigError(f"edges.list[{i}]: edge {pair[0]} -> {pair[1]} is listed twice")
+        edges[q].append(t)
+    return edges

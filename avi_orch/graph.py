@@ -1,0 +1,153 @@
+"""The job graph of A-AVI (facts §4): rounds of train → estimate → plan → collect → evaluate.
+
+Each stage is a batch of jobs handed to the ``Scheduler``. A job's identity (what it computes from
+what) and its key (the identity under the current code) are computed before it runs, so a job whose
+output already exists in the store is skipped. That one rule gives resume (re-running a run redoes
+nothing finished), sharing between runs and option reuse across tasks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import pandas as pd
+
+from avi_orch.keys import companion_identity, identity, store_key
+from avi_orch.learners import LEARNERS
+from avi_orch.scheduler import Scheduler
+from avi_orch.stages import STAGES, JobSpec
+from avi_orch.store import ArtifactRef, Store, StoreError
+from avi_orch.tables import table
+from avi_orch.task import Task
+
+Echo = Callable[[str], None]
+
+
+def option_name(names: list[str], q: int, t: int) -> str:
+    return f"{names[q]}->{names[t]}"
+
+
+class AAVI:
+    """Builds each round's jobs from the task and the keys of the previous round's outputs."""
+
+    def __init__(self, task: Task, store: Store, scheduler: Scheduler, echo: Echo = print) -> None:
+        self.task, self.store, self.scheduler, self.echo = task, store, scheduler, echo
+        self.problem = task.problem()
+        self.names = task.regions.names
+        self.options = [(q, j, t) for q, out in enumerate(task.edges) for j, t in enumerate(out)]
+        self.learner = LEARNERS.get(task.learner_kind)
+        self._identities: dict[str, str] = {}  # store key -> identity, for the keys this graph made
+
+    def _identity_of(self, key: str | None) -> str | None:
+        if key is None:
+            return None
+        if key not in self._identities:  # an artifact made elsewhere (a transfer's options)
+            self._identities[key] = self.store.config(key).get("identity", key)
+        return self._identities[key]
+
+    def _spec(self, kind: str, config: dict[str, Any], inputs: dict[str, Any], edge: str, round_: int) -> JobSpec:
+        config = {"problem": self.problem, "seed": self.task.seed, **config}
+        ids = {k: [self._identity_of(x) for x in v] if isinstance(v, list) else self._identity_of(v)
+               for k, v in inputs.items()}
+        ident = identity(kind, config, ids)
+        key = store_key(ident, STAGES[kind].fingerprint(self.task.family, self.task.learner_kind))
+        self._identities[key] = ident
+        refs = {k: [self._ref(x) for x in v] if isinstance(v, list) else self._ref(v) for k, v in inputs.items()}
+        return JobSpec(kind, key, ident, str(self.store.root.resolve()), config, refs, self.task.family,
+                       self.task.learner_kind, edge, round_)
+
+    def _ref(self, key: str | None) -> ArtifactRef | None:
+        if key is None:
+            return None
+        ref = self.store.ref(key)
+        if ref is None:
+            raise StoreError(f"input artifact {key} is not in the catalog")
+        return ref
+
+    def _train_inputs(self, previous: str | None, distribution: str | None) -> dict[str, Any]:
+        """The edge's previous learner state, the companions its learner carries over (TD3's replay
+        buffer), and D."""
+        inputs: dict[str, Any] = {"policy": previous, "distribution": distribution}
+        for kind in self.learner.carried:
+            inputs[kind] = companion_identity(previous, kind) if previous else None
+            if previous:
+                self._identities[inputs[kind]] = companion_identity(self._identity_of(previous), kind)
+        return inputs
+
+    def _estimate_and_plan(self, policies: list[str], distribution: str | None, i: int) -> tuple[JobSpec, int]:
+        """Stages 2-3 of a round: A-AVI's expected ADP and value iteration, or R-AVI's bounds and robust plan."""
+        avi, ravi = self.task.avi, self.task.ravi
+        if self.task.algorithm == "r-avi":
+            est_cfg = {"method": "bounds", "bound_states": ravi.bound_states, "bound_rollouts": ravi.bound_rollouts,
+                       "round": i, "start_sampling": avi.start_sampling}
+            plan_cfg = {"method": "robust", "vi_sweeps": ravi.vi_sweeps, "vi_tolerance": ravi.vi_tolerance,
+                        "v_min": ravi.v_min, "round": i}
+        else:
+            est_cfg = {"estimate_rollouts": avi.estimate_rollouts, "round": i, "start_sampling": avi.start_sampling}
+            plan_cfg = {"vi_sweeps": avi.vi_sweeps, "vi_tolerance": avi.vi_tolerance, "v_min": avi.v_min,
+                        "round": i}
+        est = self._spec("estimate", est_cfg, {"policies": policies, "distribution": distribution}, "", i)
+        samples = self._samples(self.scheduler.run_batch([est]))
+        plan = self._spec("plan", plan_cfg, {"adp": est.key}, "", i)
+        self.scheduler.run_batch([plan])
+        return plan, samples
+
+    @staticmethod
+    def _samples(outcomes: list[Any]) -> int:
+        return sum(int(x.meta["samples"]) for x in outcomes if STAGES[x.spec.kind].counts_samples)
+
+    def _evaluate(self, plan: JobSpec, policies: list[str], samples: int, i: int, rounds: int) -> None:
+        ev = self._spec("evaluate", {"episodes": self.task.evaluation.episodes, "samples": samples, "round": i},
+                        {"plan": plan.key, "policies": policies}, "", i)
+        self.scheduler.run_batch([ev])
+        row = self.store_read(ev.key).iloc[0]
+        self.echo(f"round {i:>2}/{rounds}  samples {samples:>11,}  success {row.success_rate:.3f}  "
+                  f"return {row.discounted_return:.3f}  wall {self.scheduler.wall_of(ev.key):6.1f}s  plan {row.plan}")
+
+    def store_read(self, key: str) -> pd.DataFrame:
+        df = self.store.read(key)
+        assert isinstance(df, pd.DataFrame)
+        return df
+
+    def run(self, policies: list[str] | None = None, distribution: str | None = None) -> pd.DataFrame:
+        """All rounds; ``policies`` and ``distribution`` seed the first round (fine-tuning stored options)."""
+        task, avi = self.task, self.task.avi
+        current: list[str | None] = list(policies) if policies else [None] * len(self.options)
+        samples = 0
+        learner = task.learner_config()
+        for i in range(1, avi.rounds + 1):
+            train = [
+                self._spec("train", {"source": q, "target": t, "learner": learner, "round": i,
+                                     "start_sampling": avi.start_sampling},
+                           self._train_inputs(current[o], distribution), option_name(self.names, q, t), i)
+                for o, (q, _, t) in enumerate(self.options)
+            ]
+            samples += self._samples(self.scheduler.run_batch(train))
+            trained = [s.key for s in train]
+            current = list(trained)
+            plan, n = self._estimate_and_plan(trained, distribution, i)
+            samples += n
+            if avi.alternation:
+                col = self._spec("collect", {"collect_rollouts": avi.collect_rollouts, "round": i},
+                                 {"plan": plan.key, "policies": trained, "distribution": distribution}, "", i)
+                samples += self._samples(self.scheduler.run_batch([col]))
+                distribution = col.key
+            self._evaluate(plan, trained, samples, i, avi.rounds)
+        return table(self.store, "evaluations", run=self.scheduler.run)
+
+    def plan_only(self, policies: list[str], distribution: str | None) -> pd.DataFrame:
+        """R-AVI transfer: bounds, robust plan and evaluation with stored options; no training."""
+        for key, (q, _, t) in zip(policies, self.options, strict=True):
+            self.store.add_ref(self.scheduler.run, key, "option", option_name(self.names, q, t), 0,
+                               self.scheduler.wall())
+        if distribution is not None:
+            self.store.add_ref(self.scheduler.run, distribution, "distribution", "", 0, self.scheduler.wall())
+        plan, samples = self._estimate_and_plan(policies, distribution, 1)
+        self._evaluate(plan, policies, samples, 1, 1)
+        return table(self.store, "evaluations", run=self.scheduler.run)
+
+
+def expected_jobs(task: Task) -> int:
+    per_round = sum(map(len, task.edges)) + 3 + int(task.avi.alternation)  # train…, estimate, plan, (collect), evaluate
+    return per_round * task.avi.rounds

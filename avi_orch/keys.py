@@ -1,0 +1,114 @@
+"""Job identities, code fingerprints and store keys.
+
+A job has two hashes:
+
+* its **identity**: the stage, the producing config (task content, seed, round, edge, ...) and its
+  inputs' identities. Every random stream of the job derives from it (Q16 fix), so a change of code
+  that keeps the numerics keeps the numbers;
+* its **key** in the store: the identity plus a fingerprint of the code that computes it. Changing
+  that code changes the key, so the job runs again (DVC hashes a stage's code dependencies;
+  Dagster memoizes on a ``code_version``). Changing code the job does not use (the CLI, figures,
+  docs) leaves the key alone.
+
+The fingerprint of a set of modules hashes the tokens (comments and blank lines dropped) of every
+``avi_orch`` module they import, transitively, found by reading their ``import`` statements.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import io
+import json
+import tokenize
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+# Part of every identity. Bump it only to change every job's random stream on purpose: the value is
+# the package version the streams were first derived with, so stores and numbers stay comparable.
+STREAM_VERSION = "0.1.0"
+
+
+def identity(kind: str, config: dict[str, Any], inputs: dict[str, Any]) -> str:
+    """A job's (or companion's) logical identity: what it computes from what, not with which code."""
+    blob = json.dumps({"kind": kind, "config": config, "inputs": inputs, "version": STREAM_VERSION},
+                      sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+def store_key(identity_: str, fingerprint: str) -> str:
+    """The store key of a job: its identity under the code that computes it."""
+    return hashlib.sha256(f"{identity_}:{fingerprint}".encode()).hexdigest()[:32]
+
+
+def companion_identity(of: str, kind: str) -> str:
+    """The identity (or key) of a job's companion payload of ``kind``, known before the job runs."""
+    return identity(kind, {}, {"of": of})
+
+
+PACKAGE_ROOT = Path(__file__).resolve().parent
+
+
+def _module_file(name: str) -> Path | None:
+    """The source file of ``avi_orch.x.y`` found on disk (nothing is imported)."""
+    parts = name.split(".")
+    if parts[0] != "avi_orch":
+        return None
+    base = PACKAGE_ROOT.joinpath(*parts[1:])
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
+
+
+def _imports(tree: ast.AST) -> set[str]:
+    """The ``avi_orch`` modules a module imports (``from avi_orch.x import y`` counts x.y when y is a module).
+
+    The package itself (``from avi_orch import open_store``) does not count: its ``__init__`` only re-exports.
+    """
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            for alias in node.names:
+                sub = f"{node.module}.{alias.name}"
+                found.add(sub if _module_file(sub) is not None else node.module)
+    return {m for m in found if m.startswith("avi_orch.")}
+
+
+def _tokens(path: Path) -> str:
+    """The module's source as tokens: comments and layout do not count, code and docstrings do."""
+    skip = {tokenize.COMMENT, tokenize.NL, tokenize.INDENT, tokenize.DEDENT, tokenize.ENCODING}
+    toks = tokenize.tokenize(io.BytesIO(path.read_bytes()).readline)
+    return " ".join(t.string if t.type != tokenize.NEWLINE else "\n" for t in toks if t.type not in skip)
+
+
+@cache
+def module_closure(name: str) -> frozenset[str]:
+    """``name`` and every ``avi_orch`` module it imports, transitively."""
+    seen: set[str] = set()
+    todo = [name]
+    while todo:
+        mod = todo.pop()
+        if mod in seen:
+            continue
+        path = _module_file(mod)
+        if path is None:
+            continue
+        seen.add(mod)
+        todo += sorted(_imports(ast.parse(path.read_bytes())) - seen)
+    return frozenset(seen)
+
+
+@cache
+def fingerprint(*modules: str) -> str:
+    """Hash of the code of ``modules`` and everything in ``avi_orch`` they import."""
+    names = sorted(set().union(*(module_closure(m) for m in modules)))
+    h = hashlib.sha256()
+    for mod in names:
+        path = _module_file(mod)
+        assert path is not None
+        h.update(f"{mod}\n{_tokens(path)}\n".encode())
+    return h.hexdigest()[:16]

@@ -1,0 +1,100 @@
+"""What a learner gives the pipeline: the interface every option learner implements.
+
+A learner trains one edge's option for one A-AVI round (facts §4.2 step 2) in the edge's training
+MDP of any family whose spaces it supports, continuing from the state it left in the previous
+round. It owns its within-job checkpoints (so a killed job resumes bit-identically), reports its
+progress, returns per-iteration training statistics, and turns a stored state into an ``Actor``.
+"""
+
+from __future__ import annotations
+
+import os
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import pandas as pd
+import torch
+
+from avi_orch.families.base import Actor, Problem, StartSampler
+
+
+@dataclass
+class TrainJob:
+    """One edge's training for one round, as a learner sees it."""
+
+    problem: Problem
+    source: int
+    target: int
+    config: Any  # the learner's config dataclass
+    starts: StartSampler  # start states from D_source
+    seed: np.random.SeedSequence  # the job's own random stream (Q16 fix)
+    previous: dict[str, Any] | None  # the learner's state after the previous round (None in round 1)
+    carried: dict[str, Any] = field(default_factory=dict)  # the previous round's companions, by kind
+    checkpoint: Path | None = None  # where within-job checkpoints go (stem; a learner adds suffixes)
+    checkpoint_iterations: int = 0  # iteration-based learners: iterations between checkpoints (0: none)
+    checkpoint_steps: int = 0  # step-based learners: env steps between checkpoints (0: none)
+    # progress for the coordinator: report(record, now) writes at most once a second unless ``now``
+    report: Callable[[dict[str, Any], bool], None] = lambda record, now=False: None
+
+    def checkpoint_files(self, *suffixes: str) -> list[Path]:
+        assert self.checkpoint is not None
+        return [self.checkpoint.with_suffix(s) for s in suffixes]
+
+
+@dataclass
+class TrainOutput:
+    state: dict[str, Any]  # the learner's state after this round (a torch payload)
+    meta: dict[str, Any]  # at least "samples": counted env steps (facts §7.1)
+    stats: pd.DataFrame  # one row per iteration or episode: the training statistics table
+    carried: dict[str, Any] = field(default_factory=dict)  # companions the next round reads (kind -> payload)
+
+
+class Learner(ABC):
+    """An option learner. Register one in ``avi_orch.learners``."""
+
+    name: ClassVar[str]
+    config: ClassVar[type]  # the ``[learner]`` table's schema (see ``avi_orch.config``)
+    carried: ClassVar[tuple[str, ...]] = ()  # companion kinds handed from round to round
+    prunable: ClassVar[tuple[str, ...]] = ()  # companions ``gc --replays`` may prune once superseded
+
+    @abstractmethod
+    def train(self, job: TrainJob) -> TrainOutput:
+        """Continue training ``job``'s option for one round (resuming from its checkpoint if any)."""
+
+    @abstractmethod
+    def actor(self, state: dict[str, Any], problem: Problem) -> Actor:
+        """The option as a batched policy, from a state ``train`` returned."""
+
+    def config_dict(self, config: Any) -> dict[str, Any]:
+        """The config as JSON data (part of the train jobs' identities)."""
+        from dataclasses import asdict
+
+        return asdict(config)
+
+    def config_from(self, data: dict[str, Any]) -> Any:
+        return self.config(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+def save_atomically(path: Path, write: Callable[[Any], None]) -> None:
+    """Write a checkpoint file whole or not at all (temporary file, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any] | None:
+    """A torch checkpoint (``weights_only``), or None when it is missing or damaged (it is removed:
+    a damaged checkpoint only costs the work since the job started)."""
+    if not path.exists():
+        return None
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception:
+        path.unlink(missing_ok=True)
+        return None

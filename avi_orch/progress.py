@@ -1,0 +1,69 @@
+"""Showing a run's progress: a tqdm bar per round's training batch on a terminal, plain lines in a log.
+
+The scheduler calls ``on_event(what, outcome, done, total)`` when a job is found in the store
+(``cached``), finishes (``done``), or reports progress while it runs (``progress``: the record a
+learner wrote, e.g. ``{"unit": "steps", "done": 4200, "total": 100000, "success": 0.35}``).
+Diagnostics go through ``logging`` (logger ``avi_orch``); ``--verbose`` shows them.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from tqdm import tqdm
+
+Echo = Callable[[str], None]
+log = logging.getLogger("avi_orch")
+
+
+def setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING, stream=sys.stderr,
+                        format="avi-orch: %(levelname)s: %(message)s")
+
+
+def _describe(record: dict[str, Any]) -> str:
+    text = f"{record['done']:,}/{record['total']:,} {record['unit']}"
+    if "episodes" in record:
+        text += f", {record['episodes']} episodes"
+    return text + f", recent success {record['success']:.2f}"
+
+
+def progress_printer(echo: Echo, tty: bool) -> Callable[[str, Any, int, int], None]:
+    """Live job progress of the training batches: a bar on a terminal, a line per finished job (and
+    per tenth of a long job) otherwise."""
+    bars: dict[int, tqdm] = {}  # round -> its training bar
+    shown: dict[str, int] = {}  # job key -> tenths of its progress already printed (non-terminal output)
+    running: dict[str, str] = {}  # job key -> its latest progress, for the bar's postfix
+
+    def on_event(what: str, outcome: Any, done: int, total: int) -> None:
+        spec = outcome.spec
+        if spec.kind != "train":
+            return
+        if tty:
+            bar = bars.get(spec.round)
+            if bar is None:
+                bar = bars[spec.round] = tqdm(total=total, desc=f"round {spec.round} train", unit="option",
+                                              leave=False, dynamic_ncols=True)
+            if what == "progress":
+                running[spec.key] = f"{spec.edge}: {_describe(outcome.meta)}"
+            else:
+                running.pop(spec.key, None)
+                bar.update(done - bar.n)
+            bar.set_postfix_str("; ".join(running.values())[:120], refresh=True)
+            if done == total and what != "progress":
+                bar.close()
+                bars.pop(spec.round, None)
+            return
+        if what == "progress":
+            record = outcome.meta
+            tenth = 10 * record["done"] // max(record["total"], 1)
+            if tenth > shown.get(spec.key, 0):
+                shown[spec.key] = tenth
+                echo(f"  round {spec.round} train {done}/{total} {spec.edge}: {_describe(record)}")
+        elif done == total or what == "done":
+            echo(f"  round {spec.round} train {done}/{total} {what:6} {spec.edge}")
+
+    return on_event

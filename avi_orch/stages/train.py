@@ -1,0 +1,25 @@
+"""Stage ``train``: continue one edge's option for a round from D_source (facts §4.2 step 2).
+
+The learner (``learner.kind``) carries its state over from the previous round (its ``policy``
+input, plus the companions it declares, such as TD3's replay buffer), checkpoints within the job,
+and returns its training statistics, stored beside the option as the ``training`` companion.
+"""
+
+from __future__ import annotations
+
+from avi_orch.learners.base import TrainJob
+from avi_orch.stages.common import JobSpec, StageOutput, learner_of, load, problem_of, progress_reporter, start_states
+
+
+def run(spec: JobSpec) -> StageOutput:
+    cfg = spec.config
+    problem = problem_of(spec)
+    learner = learner_of(spec)
+    q, t = cfg["source"], cfg["target"]
+    carried = {kind: load(spec.root, spec.inputs[kind]) for kind in learner.carried if spec.inputs.get(kind)}
+    job = TrainJob(problem, q, t, learner.config_from(cfg["learner"]), start_states(spec, problem).sampler(q),
+                   spec.seed, load(spec.root, spec.inputs.get("policy")), carried, spec.checkpoint,
+                   spec.checkpoint_every, spec.checkpoint_steps, progress_reporter(spec))
+    out = learner.train(job)
+    stats = out.stats.assign(edge=spec.edge, round=spec.round)
+    return StageOutput(out.state, out.meta, {**out.carried, "training": stats})

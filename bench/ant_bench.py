@@ -31,23 +31,24 @@ sys.path.insert(0, str(ROOT / "bench"))
 def ours(total: int, warmup: int = 500, train_every: int = 1) -> dict[str, float]:
     import torch
 
-    from avi_orch.ant_stages import AntProblem
-    from avi_orch.learners.td3 import TD3, EdgeMDP, TD3Config, TD3Progress, train_td3
+    from avi_orch.families import FAMILIES
+    from avi_orch.learners.td3 import TD3, TD3Config, TD3Progress, train_td3
     from avi_orch.task import load_task
 
     torch.set_num_threads(1)
-    problem = AntProblem(load_task(ROOT / "jobs" / "ant_maze.toml").problem())
-    agent = TD3(problem.obs_dim, 8, 30.0, TD3Config(train_every=train_every), 0)
-    mdp = EdgeMDP(problem.batch, problem.regions, 0, 1, problem.option_horizon)
+    task = load_task(ROOT / "jobs" / "ant_maze.toml")
+    problem = FAMILIES.get(task.family).problem(task.problem())
+    agent = TD3(problem.obs_dim, problem.act_dim, problem.action_scale, TD3Config(train_every=train_every), 0)
+    env = problem.edge_env(0, 1)
     rng = np.random.default_rng(0)
 
     def sampler(n: int, r: np.random.Generator) -> np.ndarray:
-        return problem.default_starts(0, n, r)
+        return problem.initial_starts(0, n, r)
 
     progress = TD3Progress()
-    train_td3(agent, mdp, sampler, progress, warmup, 0)  # fill the buffer first, as the plain loop does
+    train_td3(agent, env, sampler, progress, warmup, 0)  # fill the buffer first, as the plain loop does
     t0 = time.perf_counter()
-    train_td3(agent, mdp, sampler, progress, 0, total)
+    train_td3(agent, env, sampler, progress, 0, total)
     wall = time.perf_counter() - t0
     n = 300
     t1 = time.perf_counter()
@@ -134,16 +135,20 @@ def stacked(agents: int = 3, n: int = 300) -> None:
 
 
 def train(rounds: int, steps: int, store_root: str, workers: int) -> None:
-    from avi_orch.pipeline import AAVI, prepare_run, progress_printer
-    from avi_orch.scheduler import Scheduler, process_pool
-    from avi_orch.store import Store
-    from avi_orch.task import apply_overrides, parse_task
+    import tomllib
 
-    text = apply_overrides((ROOT / "jobs" / "ant_maze.toml").read_text(),
-                           [f"avi.rounds={rounds}", f"learner.steps={steps}"])
-    task = parse_task(text, "jobs/ant_maze.toml")
+    from avi_orch import open_store
+    from avi_orch.graph import AAVI
+    from avi_orch.progress import progress_printer
+    from avi_orch.runs import prepare_run
+    from avi_orch.scheduler import Scheduler, process_pool
+    from avi_orch.task import apply_overrides, task_from_dict
+
+    document = apply_overrides(tomllib.loads((ROOT / "jobs" / "ant_maze.toml").read_text()),
+                               [f"avi.rounds={rounds}", f"learner.steps={steps}"])
+    task = task_from_dict(document, "jobs/ant_maze.toml")
     run = f"ant-maze-{steps}"
-    store = Store(store_root)
+    store = open_store(store_root, create=True)
     offset = prepare_run(store, task, run, force=True)
     print(f"AntMaze: {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} workers")
     scheduler = Scheduler(store, run, lambda: process_pool(workers), clock_offset=offset,
@@ -175,7 +180,8 @@ def report(store, run: str, estimate_rollouts: int = 50) -> None:
             print(f"  option {edge}: P(reach {target}) ~ {reach:.3f} (discounted by steps, "
                   f"{estimate_rollouts} rollouts), training episodes' recent success "
                   f"{meta.get('recent_success', float('nan')):.2f}, train job {seconds:.0f} s")
-            if "companions" in meta:  # the reward is -distance to the target: how close did training get?
+            # the reward is -distance to the target: how close did training get? (TD3 options' replay buffer)
+            if "replay" in meta.get("companions", {}):
                 replay = store.read(meta["companions"]["replay"])
                 n, ptr = len(replay["rew"]), int(replay["ptr"])
                 rew = replay["rew"][np.r_[ptr:n, 0:ptr] if ptr < n else np.arange(n)]
@@ -197,7 +203,7 @@ def main() -> None:
     parser.add_argument("--report", metavar="RUN", help="only print the per-round report of RUN from --store")
     args = parser.parse_args()
     if args.report:
-        from avi_orch.store import open_store
+        from avi_orch import open_store
 
         report(open_store(args.store), args.report)
         return

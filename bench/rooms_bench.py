@@ -39,22 +39,29 @@ def env_throughput(batch: int, seconds: float = 2.0) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def nine_rooms_problem():
+    """9-Rooms with doorway regions, options of at most 21 steps, gamma 0.99 (the rooms family's problem)."""
+    from avi_orch.families import FAMILIES
+    from avi_orch.task import task_from_dict
+
+    task = task_from_dict({"name": "bench", "env": {"kind": "rooms", "layout": "nine-rooms", "option_horizon": 20,
+                                                    "gamma": 0.99}, "regions": {"kind": "doorways"}}, "bench")
+    return FAMILIES.get(task.family).problem(task.problem())
+
+
 def ars_throughput(seconds: float = 4.0) -> tuple[float, float]:
-    from avi_orch.envs import RoomsGeometry, builtin_layout
     from avi_orch.learners.ars import ARSConfig, train_ars
     from avi_orch.learners.policy import MLPPolicy
-    from avi_orch.regions import doorway_regions
 
-    layout = builtin_layout("nine-rooms")
-    geometry, regions = RoomsGeometry(layout), doorway_regions(layout)
+    problem = nine_rooms_problem()
+    regions = problem.regions
     rng = np.random.default_rng(0)
     policy = MLPPolicy.initial((2, 30, 30, 2), np.array([1.0, np.pi / 2]), rng)
     cfg = ARSConfig(iterations=20)  # the shipped settings
     samples, iterations, t0 = 0, 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        policy, n = train_ars(policy, cfg, geometry, regions, 1, 3, lambda k, r: regions.sample_centre(1, k, r),
-                              rng, 20, 0.99)
-        samples += n
+        policy, progress = train_ars(policy, cfg, problem, 1, 3, lambda k, r: regions.sample_centre(1, k, r), rng)
+        samples += progress.samples
         iterations += cfg.iterations
     dt = time.perf_counter() - t0
     return samples / dt, iterations / dt

@@ -29,14 +29,16 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=48)
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from avi_orch.envs import RoomsGeometry, builtin_layout
-    from avi_orch.learners.ars import ARSConfig, train_ars
+    from avi_orch.families import FAMILIES
+    from avi_orch.learners.ars import ARSConfig, PerturbedPolicies, train_ars
     from avi_orch.learners.policy import MLPPolicy
-    from avi_orch.regions import doorway_regions
-    from avi_orch.rollouts import option_rollouts
+    from avi_orch.task import task_from_dict
 
-    layout = builtin_layout("nine-rooms")
-    geometry, regions = RoomsGeometry(layout), doorway_regions(layout)
+    # 9-Rooms, doorway regions, options of at most 21 steps, gamma 0.99
+    task = task_from_dict({"name": "start-edge", "env": {"kind": "rooms", "layout": "nine-rooms", "option_horizon": 20,
+                                                         "gamma": 0.99}, "regions": {"kind": "doorways"}}, "bench")
+    problem = FAMILIES.get(task.family).problem(task.problem())
+    regions = problem.regions
     source, target = 0, 1
     sampler = lambda n, r: regions.sample_centre(source, n, r)  # noqa: E731
     for label, overrides in SETTINGS.items():
@@ -45,12 +47,12 @@ def main() -> None:
         for seed in range(args.seeds):
             rng = np.random.default_rng(np.random.SeedSequence([seed, 2021]))
             policy = MLPPolicy.initial((2, 30, 30, 2), np.array([1.0, np.pi / 2]), rng)
-            policy, n = train_ars(policy, ARSConfig(**overrides), geometry, regions, source, target, sampler, rng,
-                                  20, 0.99)
-            test = option_rollouts(geometry, regions, source, regions.regions[target].centre, policy,
-                                   policy.theta[None], sampler(200, np.random.default_rng(seed)), 20)
+            policy, progress = train_ars(policy, ARSConfig(**overrides), problem, source, target, sampler, rng)
+            test_rng = np.random.default_rng(seed)
+            test = problem.option_rollouts(source, target, PerturbedPolicies(policy, policy.theta[None]),
+                                           sampler(200, test_rng), test_rng)
             rates.append((test.final_region == target).mean())
-            samples.append(n)
+            samples.append(progress.samples)
         rates = np.array(rates)
         print(f"{label:52} failed {int((rates < 0.5).sum()):>2}/{args.seeds} seeds, mean success "
               f"{rates.mean():.3f}, {np.mean(samples):,.0f} env steps per round ({time.perf_counter() - t0:.0f} s)")

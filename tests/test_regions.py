@@ -1,14 +1,8 @@
 import numpy as np
 
 from avi_orch.envs import RoomsGeometry, builtin_layout
-from avi_orch.regions import (
-    doorway_edges,
-    doorway_regions,
-    nearest_edges,
-    random_regions,
-    room_edges,
-    room_regions,
-)
+from avi_orch.families.rooms_regions import doorway_edges, doorway_regions, random_regions, room_edges, room_regions
+from avi_orch.regions import nearest_edges
 
 
 def test_nine_rooms_doorways_match_the_reference_table():

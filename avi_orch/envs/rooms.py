@@ -164,7 +164,8 @@ class RoomsEnv(gym.Env):
         horizon: int = DEFAULT_HORIZON,
         render_mode: str | None = None,
     ) -> None:
-        from avi_orch.regions import RegionSet, doorway_regions
+        from avi_orch.families.rooms_regions import doorway_regions
+        from avi_orch.regions import RegionSet
 
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: {render_mode!r} is not supported; use None or 'rgb_array'")

@@ -27,18 +27,8 @@ from avi_orch.families.base import (
     act_each,
     distance_reward,
 )
-from avi_orch.regions import (
-    NONE,
-    Edges,
-    RegionError,
-    RegionSet,
-    doorway_edges,
-    doorway_regions,
-    nearest_edges,
-    random_regions,
-    room_edges,
-    room_regions,
-)
+from avi_orch.families.rooms_regions import doorway_edges, doorway_regions, random_regions, room_edges, room_regions
+from avi_orch.regions import NONE, Edges, RegionError, RegionSet, nearest_edges
 
 if TYPE_CHECKING:
     from avi_orch.task import Task

@@ -8,7 +8,7 @@ import pytest
 
 import avi_orch.envs  # noqa: F401 - registers avi_orch/Rooms-v0
 from avi_orch.envs import RoomsEnv, RoomsGeometry, builtin_layout
-from avi_orch.regions import doorway_regions
+from avi_orch.families.rooms_regions import doorway_regions
 
 
 def scalar_legal(layout, s):

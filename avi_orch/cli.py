@@ -27,11 +27,12 @@ from avi_orch.runs import (
     prunable_kinds,
     run_status,
     run_sweep,
+    sweep_tasks,
 )
 from avi_orch.scheduler import default_workers, process_pool, terminate_workers
 from avi_orch.store import StoreError
 from avi_orch.tables import TABLES, ResultStore, open_store, table
-from avi_orch.task import Task, TaskError, apply_overrides, load_task, parse_task, task_from_dict
+from avi_orch.task import Task, TaskError, load_task, parse_task
 
 store_option = click.option("--store", "store_path", default="artifacts", show_default=True,
                             type=click.Path(file_okay=False), help="Artifact store folder.")
@@ -224,8 +225,10 @@ def results(run_name: str | None, store_path: str, table_name: str, task_name: s
         if task_name is not None and "run" in df:
             runs_of = store.table("runs")
             df = df[df.run.isin(runs_of.loc[runs_of.task == task_name, "run"])]
-        if iteration is not None:
-            column = "iteration" if "iteration" in df else "round"
+        if iteration is not None:  # the A-AVI round: "round" where a table has both (training)
+            column = next((c for c in ("round", "iteration") if c in df), None)
+            if column is None:
+                _fail(f"--iteration: the {table_name} table has no rounds; leave --iteration out")
             df = df[df[column] == iteration]
     except StoreError as exc:
         _fail(str(exc))
@@ -317,13 +320,8 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
     except ValueError:
         _fail(f"--seeds {seeds!r}: give seeds like 0-9 or 0,3,5")
     base = _task(task_file)
-    try:  # tasks as data: the overrides and each seed change the parsed document, never the text
-        document = apply_overrides(base.document, list(overrides))
-        suffix = "".join(f"-{o.split('=')[0].split('.')[-1]}{o.split('=', 1)[1]}" for o in overrides)
-        tasks = []
-        for seed in seed_list:
-            task = task_from_dict(document | {"seed": seed}, f"{task_file} (seed {seed})")
-            tasks.append((f"{task.name}{suffix}-seed{seed}", task))
+    try:
+        tasks = sweep_tasks(base, seed_list, list(overrides), task_file)
     except TaskError as exc:
         _fail(str(exc))
     n_workers = default_workers() if workers is None else workers

@@ -31,18 +31,10 @@ def setting(default: Any, doc: str, *, gt: float | None = None, ge: float | None
 
 
 def _range_text(meta: dict[str, Any]) -> str:
-    if meta["gt"] == 0 and meta["ge"] is None and meta["lt"] is None and meta["le"] is None:
+    bounds = {op: meta.get(key) for op, key in ((">", "gt"), (">=", "ge"), ("<", "lt"), ("<=", "le"))}
+    if bounds == {">": 0, ">=": None, "<": None, "<=": None}:
         return "positive"
-    parts = []
-    if meta["gt"] is not None:
-        parts.append(f"> {meta['gt']:g}")
-    if meta["ge"] is not None:
-        parts.append(f">= {meta['ge']:g}")
-    if meta["lt"] is not None:
-        parts.append(f"< {meta['lt']:g}")
-    if meta["le"] is not None:
-        parts.append(f"<= {meta['le']:g}")
-    return " and ".join(parts)
+    return " and ".join(f"{op} {value:g}" for op, value in bounds.items() if value is not None)
 
 
 def _type_name(default: Any) -> str:

@@ -11,13 +11,16 @@ A job has two hashes:
   docs) leaves the key alone.
 
 The fingerprint of a set of modules hashes the tokens (comments and blank lines dropped) of every
-``avi_orch`` module they import, transitively, found by reading their ``import`` statements.
+module of ``avi_orch`` (and of a plug-in's own package) that they import, transitively, found by
+reading their ``import`` statements (``if TYPE_CHECKING:`` imports do not run, so they do not count).
+Third-party libraries (numpy, torch, MuJoCo) are not part of it.
 """
 
 from __future__ import annotations
 
 import ast
 import hashlib
+import importlib.util
 import io
 import json
 import tokenize
@@ -51,31 +54,47 @@ PACKAGE_ROOT = Path(__file__).resolve().parent
 
 
 def _module_file(name: str) -> Path | None:
-    """The source file of ``avi_orch.x.y`` found on disk (nothing is imported)."""
+    """The source file of a module: ``avi_orch.x.y`` found on disk (nothing imported), a plug-in's
+    module through its import spec."""
     parts = name.split(".")
-    if parts[0] != "avi_orch":
+    if parts[0] == "avi_orch":
+        base = PACKAGE_ROOT.joinpath(*parts[1:])
+        return next((p for p in (base.with_suffix(".py"), base / "__init__.py") if p.is_file()), None)
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
         return None
-    base = PACKAGE_ROOT.joinpath(*parts[1:])
-    for path in (base.with_suffix(".py"), base / "__init__.py"):
-        if path.is_file():
-            return path
-    return None
+    return Path(spec.origin) if spec is not None and spec.origin and spec.origin.endswith(".py") else None
 
 
-def _imports(tree: ast.AST) -> set[str]:
-    """The ``avi_orch`` modules a module imports (``from avi_orch.x import y`` counts x.y when y is a module).
+def _runtime_nodes(tree: ast.AST) -> list[ast.AST]:
+    """The module's nodes, without ``if TYPE_CHECKING:`` blocks (annotations only, never run)."""
+    out, todo = [], [tree]
+    while todo:
+        node = todo.pop()
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+            todo += node.orelse
+            continue
+        out.append(node)
+        todo += ast.iter_child_nodes(node)
+    return out
 
-    The package itself (``from avi_orch import open_store``) does not count: its ``__init__`` only re-exports.
-    """
+
+def _imports(tree: ast.AST, roots: set[str]) -> set[str]:
+    """The modules of the packages ``roots`` that a module imports (``from a.x import y`` counts a.x.y
+    when y is a module). The package ``avi_orch`` itself (``from avi_orch import open_store``) does not
+    count: its ``__init__`` only re-exports."""
     found: set[str] = set()
-    for node in ast.walk(tree):
+    for node in _runtime_nodes(tree):
         if isinstance(node, ast.Import):
             found |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            if node.module.split(".")[0] not in roots:
+                continue
             for alias in node.names:
                 sub = f"{node.module}.{alias.name}"
                 found.add(sub if _module_file(sub) is not None else node.module)
-    return {m for m in found if m.startswith("avi_orch.")}
+    return {m for m in found if m.split(".")[0] in roots and m != "avi_orch"}
 
 
 def _tokens(path: Path) -> str:
@@ -89,6 +108,7 @@ def _tokens(path: Path) -> str:
 def module_closure(name: str) -> frozenset[str]:
     """``name`` and every ``avi_orch`` module it imports, transitively."""
     seen: set[str] = set()
+    roots = {"avi_orch", name.split(".")[0]}  # avi_orch, and a plug-in's own package
     todo = [name]
     while todo:
         mod = todo.pop()
@@ -98,7 +118,7 @@ def module_closure(name: str) -> frozenset[str]:
         if path is None:
             continue
         seen.add(mod)
-        todo += sorted(_imports(ast.parse(path.read_bytes())) - seen)
+        todo += sorted(_imports(ast.parse(path.read_bytes()), roots) - seen)
     return frozenset(seen)
 
 

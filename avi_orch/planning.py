@@ -8,12 +8,35 @@ region ``source[o]`` (it is that region's ``j[o]``-th out-edge) with reward
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from avi_orch.regions import Edges
+
+
+def long_format(adp: ADP | Any, names: list[str], support: np.ndarray, values: dict[str, np.ndarray]) -> pd.DataFrame:
+    """The adp table of an ADP (or its bounds): a row per option and successor where ``support`` is
+    non-zero (a "none" row for an option with none); ``values`` are (O, K + 1) per successor or (O,)."""
+    labels = [*names, "none"]
+    rows = []
+    for o in range(len(adp.source)):
+        nz = np.nonzero(support[o])[0]
+        for k in nz if len(nz) else [len(names)]:
+            rows.append((labels[adp.source[o]], int(adp.j[o]), labels[adp.target[o]], labels[k],
+                         *(float(v[o, k] if v.ndim == 2 else v[o]) for v in values.values())))
+    return pd.DataFrame(rows, columns=["source", "option", "target", "successor", *values])
+
+
+def frame_rows(adp: ADP | Any, names: list[str], df: pd.DataFrame) -> Iterator[tuple[int, int, Any]]:
+    """(option row, successor index, record) for each record of an adp table (``long_format``'s inverse)."""
+    index = {n: i for i, n in enumerate([*names, "none"])}
+    row_of = {(int(q), int(j)): o for o, (q, j) in enumerate(zip(adp.source, adp.j, strict=True))}
+    for rec in df.itertuples(index=False):
+        yield row_of[(index[rec.source], int(rec.option))], index[rec.successor], rec
 
 
 @dataclass
@@ -39,23 +62,13 @@ class ADP:
 
     def to_frame(self, names: list[str]) -> pd.DataFrame:
         """Long format: one row per (option, successor) with a non-zero weight, plus the reward."""
-        labels = [*names, "none"]
-        rows = []
-        for o in range(len(self.source)):
-            nz = np.nonzero(self.P[o])[0]
-            for k in nz if len(nz) else [len(names)]:
-                rows.append((labels[self.source[o]], int(self.j[o]), labels[self.target[o]], labels[k],
-                             float(self.P[o, k]), float(self.R[o])))
-        return pd.DataFrame(rows, columns=["source", "option", "target", "successor", "probability", "reward"])
+        return long_format(self, names, self.P, {"probability": self.P, "reward": self.R})
 
     @classmethod
     def from_frame(cls, df: pd.DataFrame, names: list[str], edges: Edges) -> ADP:
         adp = cls.empty(edges)
-        index = {n: i for i, n in enumerate([*names, "none"])}
-        row_of = {(int(q), int(j)): o for o, (q, j) in enumerate(zip(adp.source, adp.j, strict=True))}
-        for rec in df.itertuples(index=False):
-            o = row_of[(index[rec.source], int(rec.option))]
-            adp.P[o, index[rec.successor]] = rec.probability
+        for o, k, rec in frame_rows(adp, names, df):
+            adp.P[o, k] = rec.probability
             adp.R[o] = rec.reward
         return adp
 

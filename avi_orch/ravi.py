@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from avi_orch.planning import ADP, first_argmax, region_max
+from avi_orch.planning import ADP, first_argmax, frame_rows, long_format, region_max
 from avi_orch.regions import Edges
 
 
@@ -39,25 +39,13 @@ class ADPBounds:
         return cls(a.source, a.j, a.target, a.P.copy(), a.P.copy(), a.R.copy(), a.R.copy())
 
     def to_frame(self, names: list[str]) -> pd.DataFrame:
-        labels = [*names, "none"]
-        rows = []
-        for o in range(len(self.source)):
-            nz = np.nonzero(self.P_up[o])[0]
-            for k in nz if len(nz) else [len(names)]:
-                rows.append((labels[self.source[o]], int(self.j[o]), labels[self.target[o]], labels[k],
-                             float(self.P_low[o, k]), float(self.P_up[o, k]), float(self.R_low[o]),
-                             float(self.R_up[o])))
-        return pd.DataFrame(rows, columns=["source", "option", "target", "successor", "p_low", "p_up", "r_low",
-                                           "r_up"])
+        return long_format(self, names, self.P_up, {"p_low": self.P_low, "p_up": self.P_up, "r_low": self.R_low,
+                                                    "r_up": self.R_up})
 
     @classmethod
     def from_frame(cls, df: pd.DataFrame, names: list[str], edges: Edges) -> ADPBounds:
         b = cls.empty(edges)
-        index = {n: i for i, n in enumerate([*names, "none"])}
-        row_of = {(int(q), int(j)): o for o, (q, j) in enumerate(zip(b.source, b.j, strict=True))}
-        for rec in df.itertuples(index=False):
-            o = row_of[(index[rec.source], int(rec.option))]
-            k = index[rec.successor]
+        for o, k, rec in frame_rows(b, names, df):
             b.P_low[o, k], b.P_up[o, k], b.R_low[o], b.R_up[o] = rec.p_low, rec.p_up, rec.r_low, rec.r_up
         return b
 

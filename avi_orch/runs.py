@@ -11,6 +11,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import re
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor
@@ -26,7 +27,7 @@ from avi_orch.regions import reachable
 from avi_orch.scheduler import DaskExecutor, InlineExecutor, JobFailed, Scheduler, default_workers, process_pool
 from avi_orch.stages import STAGES
 from avi_orch.store import Store, StoreError
-from avi_orch.task import Task, TaskError, parse_task
+from avi_orch.task import Task, TaskError, apply_overrides, parse_task, task_from_dict
 
 Echo = Callable[[str], None]
 
@@ -276,6 +277,19 @@ def fit_options(task: Task, source: Task, available: dict[str, str], run: str, e
     return dataclasses.replace(task, edges=edges), keys
 
 
+def sweep_tasks(base: Task, seeds: list[int], overrides: list[str], origin: str) -> list[tuple[str, Task]]:
+    """The runs of a sweep, as data: each seed (the task's top-level ``seed``) and ``--set`` override
+    changes the parsed document, never the file's text."""
+    document = apply_overrides(base.document, overrides)
+    suffix = "".join(f"-{o.split('=')[0].split('.')[-1]}{o.split('=', 1)[1]}" for o in overrides)
+    suffix = re.sub(r"[^A-Za-z0-9._-]+", "", suffix)  # a run name is a folder name
+    out = []
+    for seed in seeds:
+        task = task_from_dict(document | {"seed": seed}, f"{origin} (seed {seed})")
+        out.append((f"{task.name}{suffix}-seed{seed}", task))
+    return out
+
+
 def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, echo: Echo) -> dict[str, str]:
     """Run several runs at once on one shared executor, so their jobs interleave on the pool.
 
@@ -316,4 +330,4 @@ def prunable_kinds() -> list[str]:
 
 
 __all__ = ["RunError", "RunFailed", "RunRequest", "StoreError", "default_run_name", "execute_run", "final_options",
-           "fit_options", "prepare_run", "prunable_kinds", "run_lock", "run_status", "run_sweep"]
+           "fit_options", "prepare_run", "prunable_kinds", "run_lock", "run_status", "run_sweep", "sweep_tasks"]

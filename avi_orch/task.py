@@ -43,7 +43,7 @@ class AVIConfig:
     vi_sweeps: int = setting(500, "Value-iteration sweeps.", gt=0)
     vi_tolerance: float = setting(0.0, "Stop value iteration when the sup-norm change is below this "
                                        "(0: always `vi_sweeps`, as the code).", ge=0)
-    v_min: float = setting(-1.0, "Initial value of every region in value iteration.")
+    v_min: float = setting(-1.0, "Lower clip of every region's value in value iteration (values start at 0).")
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class RAVIConfig:
     vi_sweeps: int = setting(500, "Robust value-iteration sweeps.", gt=0)
     vi_tolerance: float = setting(1e-10, "Sup-norm change of V_low and V_up that ends robust value iteration.",
                                   ge=0)
-    v_min: float = setting(-1.0, "Initial value in robust value iteration.")
+    v_min: float = setting(-1.0, "Lower clip of V_low and V_up in robust value iteration (they start at 0).")
 
 
 @dataclass(frozen=True)

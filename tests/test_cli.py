@@ -1,3 +1,4 @@
+import re
 import subprocess
 import sys
 
@@ -32,7 +33,8 @@ def test_run_results_and_runs_commands(tmp_path):
     runner = CliRunner()
     res = runner.invoke(main, ["results", "four-rooms-tiny", "--store", store, "--format", "csv"])
     assert res.exit_code == 0 and res.output.splitlines()[0].startswith("run,iteration,samples,success_rate")
-    assert "four-rooms-tiny" in runner.invoke(main, ["runs", "--store", store]).output
+    listed = runner.invoke(main, ["runs", "--store", store]).output
+    assert "four-rooms-tiny" in listed and re.search(r"20\d\d-\d\d-\d\d \d\d:\d\d:\d\d", listed)  # a date
     # the same command again resumes: nothing is recomputed
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "(resuming)" in again.stdout

@@ -61,7 +61,7 @@ def test_any_value_in_any_field_is_accepted_only_when_valid(value):
             try:
                 obj = build(cls, {name: value}, prefix)
             except ConfigError as exc:
-                assert str(exc).startswith(f"{prefix}{name}") and "\n" not in str(exc)
+                assert f"{prefix}{name}" in str(exc) and "\n" not in str(exc)  # a cross-field rule names both
                 continue
             got = getattr(obj, name)
             assert not (isinstance(got, float) and not math.isfinite(got))

@@ -16,16 +16,7 @@ import numpy as np
 
 from avi_orch.config import ConfigError, build, check_keys, setting
 from avi_orch.envs.ant import ANT_EDGES, MAZES, AntBatch, ant_regions, sample_start
-from avi_orch.families.base import (
-    Actor,
-    EnvSection,
-    Family,
-    OptionRollouts,
-    Problem,
-    TaskRollouts,
-    act_each,
-    distance_reward,
-)
+from avi_orch.families.base import Actor, EdgeMDP, EnvSection, Family, OptionRollouts, Problem, TaskRollouts
 from avi_orch.families.rooms import explicit_edges
 from avi_orch.regions import NONE
 
@@ -108,7 +99,7 @@ class AntProblem(Problem):
             chosen = np.where(region >= 0, choice[np.maximum(region, 0)], -1)
             current = np.where(chosen >= 0, chosen, current)
             live = np.flatnonzero(alive & (current >= 0))
-            actions = act_each(actors, current[live], batch.obs(state[live], t - 1), self.act_dim)
+            actions = self.act_each(actors, current[live], batch.obs(state[live], t - 1))
             state[live] = batch.step(state[live], actions)
             steps[alive] = t
             new_region = regions.locate(batch.xy(state))
@@ -125,14 +116,13 @@ class AntProblem(Problem):
         return AntEdgeEnv(self, source, target, penalty if MAZES[self.maze].block == "push" else 0.0)
 
 
-class AntEdgeEnv:
+class AntEdgeEnv(EdgeMDP):
     """An edge's training MDP (facts §3.2) in the batched simulator: reward −‖xy − centre(target)‖,
     minus AntPush's ``penalty`` while the block is pushed north (it jams the exit)."""
 
     def __init__(self, problem: AntProblem, source: int, target: int, penalty: float) -> None:
-        self.problem, self.source, self.target, self.penalty = problem, source, target, penalty
-        self.batch, self.max_steps = problem.batch, problem.option_horizon
-        self.target_centre = problem.regions.regions[target].centre
+        super().__init__(problem, source, target)
+        self.problem, self.batch, self.penalty = problem, problem.batch, penalty
 
     def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return self.batch.reset(starts, rng)
@@ -147,7 +137,7 @@ class AntEdgeEnv:
         return int(self.problem.regions.locate(obs[None, :2])[0])
 
     def reward(self, obs: np.ndarray) -> float:
-        r = distance_reward(obs, self.target_centre)
+        r = -self.distance(obs)
         if self.penalty and obs[16] > 0.01:
             r -= self.penalty
         return r

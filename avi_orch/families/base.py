@@ -67,37 +67,39 @@ class TaskRollouts:
         return np.where(self.reached, gamma ** (self.steps - 1), 0.0)
 
 
-def act_each(actors: list[Actor], which: np.ndarray, obs: np.ndarray, act_dim: int) -> np.ndarray:
-    """Actions when observation i runs ``actors[which[i]]``: one batched call per distinct actor."""
-    actions = np.zeros((len(obs), act_dim))
-    for p in np.unique(which):
-        mask = which == p
-        actions[mask] = actors[p](obs[mask])
-    return actions
-
-
-def distance_reward(obs: np.ndarray, centre: np.ndarray) -> float:
-    """The edge MDP's shaped reward (facts §3.2): minus the xy distance to the target region's centre."""
-    return -float(np.linalg.norm(obs[:2] - centre))
-
-
-class EdgeEnv(Protocol):
-    """One edge's training MDP (facts §3.2) for a batch of episodes, one transition at a time.
+class EdgeMDP(ABC):
+    """One edge's training MDP (facts §3.2), one transition at a time (a batch of one episode).
 
     The episode ends on entering any region other than ``source`` (success if it is ``target``), on
-    a collision (a failure), or after ``max_steps + 1`` steps.
+    a collision (a failure), or after ``max_steps + 1`` steps. The reward is minus the xy distance
+    to the target region's centre.
     """
 
-    source: int
-    target: int
-    target_centre: np.ndarray
-    max_steps: int
+    def __init__(self, problem: Problem, source: int, target: int) -> None:
+        self.source, self.target, self.max_steps = source, target, problem.option_horizon
+        self.target_centre = problem.regions.regions[target].centre
 
-    def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...
-    def observe(self, state: np.ndarray, t: int) -> np.ndarray: ...
-    def step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, bool]: ...
-    def region(self, obs: np.ndarray) -> int: ...
-    def reward(self, obs: np.ndarray) -> float: ...
+    @abstractmethod
+    def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The simulator state of start samples (a start from D, or a region sampler's)."""
+
+    @abstractmethod
+    def observe(self, state: np.ndarray, t: int) -> np.ndarray:
+        """What the policy sees at step ``t``."""
+
+    @abstractmethod
+    def step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The next state and whether the move collided."""
+
+    @abstractmethod
+    def region(self, obs: np.ndarray) -> int:
+        """The region an observation lies in (NONE: none)."""
+
+    def distance(self, obs: np.ndarray) -> float:
+        return float(np.linalg.norm(obs[:2] - self.target_centre))
+
+    def reward(self, obs: np.ndarray) -> float:
+        return -self.distance(obs)
 
 
 class Problem(ABC):
@@ -120,6 +122,14 @@ class Problem(ABC):
     def act_dim(self) -> int:
         return len(self.action_scale)
 
+    def act_each(self, actors: list[Actor], which: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """Actions when observation i runs ``actors[which[i]]``: one batched call per distinct actor."""
+        actions = np.zeros((len(obs), self.act_dim))
+        for p in np.unique(which):
+            mask = which == p
+            actions[mask] = actors[p](obs[mask])
+        return actions
+
     @abstractmethod
     def initial_starts(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:
         """The region's own start sampler: the plan walk's and the evaluation's starts (facts §1.10)."""
@@ -140,7 +150,7 @@ class Problem(ABC):
         """The hierarchical policy: ``choice[q]`` indexes ``actors`` for region q's option (-1: none)."""
 
     @abstractmethod
-    def edge_env(self, source: int, target: int, penalty: float = 0.0) -> EdgeEnv:
+    def edge_env(self, source: int, target: int, penalty: float = 0.0) -> EdgeMDP:
         """Edge source → target's training MDP, one transition at a time; ``penalty`` weighs the
         family's shaping penalty where it has one (AntPush: the block pushed the wrong way)."""
 
@@ -180,7 +190,7 @@ class Family(ABC):
     name: ClassVar[str]
     default_learner: ClassVar[str]
     algorithms: ClassVar[tuple[str, ...]] = ("a-avi", "r-avi")
-    map_module: ClassVar[str]  # module with ``draw_map(store, run, task, out, iteration, trajectories)``
+    map_module: ClassVar[str]  # module with ``draw_background(ax, env)`` for ``avi-orch show`` (matplotlib)
 
     @abstractmethod
     def parse(self, raw: dict[str, Any]) -> EnvSection:

@@ -17,16 +17,7 @@ import numpy as np
 from avi_orch.config import ConfigError, build, check_keys, check_number, setting
 from avi_orch.envs.layouts import Layout, LayoutError, builtin_layout
 from avi_orch.envs.rooms import ACTION_HIGH, RoomsGeometry
-from avi_orch.families.base import (
-    Actor,
-    EnvSection,
-    Family,
-    OptionRollouts,
-    Problem,
-    TaskRollouts,
-    act_each,
-    distance_reward,
-)
+from avi_orch.families.base import Actor, EdgeMDP, EnvSection, Family, OptionRollouts, Problem, TaskRollouts
 from avi_orch.families.rooms_regions import doorway_edges, doorway_regions, random_regions, room_edges, room_regions
 from avi_orch.regions import NONE, Edges, RegionError, RegionSet, nearest_edges
 
@@ -125,7 +116,7 @@ class RoomsProblem(Problem):
             moving = alive & (current >= 0)
             actions = np.zeros_like(s)
             if moving.any():
-                actions[moving] = act_each(actors, current[moving], s[moving], self.act_dim)
+                actions[moving] = self.act_each(actors, current[moving], s[moving])
             s2, blocked = geometry.step(s, actions)
             s = np.where(alive[:, None], s2, s)
             new_region = regions.locate(s)
@@ -144,14 +135,12 @@ class RoomsProblem(Problem):
         return RoomsEdgeEnv(self, source, target)
 
 
-class RoomsEdgeEnv:
-    """An edge's training MDP in the rooms, one transition at a time: observation = position,
-    reward −‖s − centre(target)‖, a collision ends the episode as a failure."""
+class RoomsEdgeEnv(EdgeMDP):
+    """An edge's training MDP in the rooms: observation = position, a collision ends the episode."""
 
     def __init__(self, problem: RoomsProblem, source: int, target: int) -> None:
-        self.problem, self.source, self.target = problem, source, target
-        self.max_steps = problem.option_horizon
-        self.target_centre = problem.regions.regions[target].centre
+        super().__init__(problem, source, target)
+        self.problem = problem
 
     def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return np.atleast_2d(starts).astype(float, copy=True)
@@ -165,9 +154,6 @@ class RoomsEdgeEnv:
 
     def region(self, obs: np.ndarray) -> int:
         return int(self.problem.regions.locate(obs[None])[0])
-
-    def reward(self, obs: np.ndarray) -> float:
-        return distance_reward(obs, self.target_centre)
 
 
 class RoomsFamily(Family):

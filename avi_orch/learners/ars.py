@@ -36,8 +36,7 @@ from avi_orch.learners.policy import MLPPolicy
 
 @dataclass(frozen=True)
 class ARSConfig:
-    iterations: int = setting(200, "ARS iterations per option per round (the code's 200; the paper says 300).",
-                              gt=0)
+    iterations: int = setting(200, "Iterations per option per round (the code's 200; the paper says 300).", gt=0)
     directions: int = setting(30, "Perturbation directions N per iteration (2N rollouts).", gt=0)
     top: int = setting(15, "Best directions b used in the update (at most `directions`).", gt=0)
     noise: float = setting(0.05, "Perturbation scale ν.", gt=0)

@@ -39,7 +39,7 @@ from torch import nn
 
 from avi_orch.config import setting
 from avi_orch.families.base import Actor as PolicyActor
-from avi_orch.families.base import EdgeEnv, Problem, StartSampler, distance_reward
+from avi_orch.families.base import EdgeMDP, Problem, StartSampler
 from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
 
 
@@ -246,7 +246,7 @@ class TD3Progress:
         return float(np.mean(self.successes)) if self.successes else 0.0
 
 
-def train_td3(agent: TD3, env: EdgeEnv, sample_starts: StartSampler, progress: TD3Progress, warmup: int,
+def train_td3(agent: TD3, env: EdgeMDP, sample_starts: StartSampler, progress: TD3Progress, warmup: int,
               total: int, on_episode: Callable[[TD3Progress], None] | None = None) -> TD3Progress:
     """Run whole episodes of the edge MDP until ``total`` counted steps, one update per counted step.
 
@@ -285,7 +285,7 @@ def train_td3(agent: TD3, env: EdgeEnv, sample_starts: StartSampler, progress: T
         progress.successes.append(success)
         progress.history.append({"episode": progress.episodes, "steps": progress.steps, "length": length,
                                  "return": ret, "success": float(success),
-                                 "distance": -distance_reward(obs, env.target_centre),
+                                 "distance": env.distance(obs),
                                  **_means(losses)})
         if on_episode is not None:
             on_episode(progress)

@@ -24,6 +24,7 @@ from avi_orch.runs import (
     RunFailed,
     RunRequest,
     execute_run,
+    gc_lock,
     prunable_kinds,
     run_status,
     run_sweep,
@@ -190,6 +191,14 @@ def status(run_name: str, store_path: str) -> None:
 def gc(store_path: str, yes: bool, replays: bool) -> None:
     """Remove artifacts that no run references (a dry run unless --yes)."""
     store = _store(store_path)
+    try:
+        with gc_lock(store):
+            _collect_garbage(store, yes, replays)
+    except RunError as exc:
+        _fail(str(exc))
+
+
+def _collect_garbage(store: ResultStore, yes: bool, replays: bool) -> None:
     orphans = store.unreferenced()
     stale = store.superseded(prunable_kinds()) if replays else orphans.iloc[:0]
     for row in [*orphans.itertuples(), *stale.itertuples()]:

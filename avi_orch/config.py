@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from typing import Any
 
 INT64_MAX = 2**63 - 1
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")  # a task or run name is also a folder name
 
 
 class ConfigError(ValueError):
@@ -47,6 +49,16 @@ def _type_name(default: Any) -> str:
     if isinstance(default, tuple):
         return "a list of whole numbers"
     return "a string"
+
+
+def check_name(value: Any, where: str) -> str:
+    """A task or run name: 1-128 letters, digits, '.', '_' or '-', starting with a letter or digit
+    (it names a folder in the store, so no '/', no '..', no spaces)."""
+    if not isinstance(value, str) or not NAME_PATTERN.fullmatch(value) or ".." in value:
+        shown = repr(value) if not isinstance(value, str) or len(value) <= 40 else repr(value[:40] + "...")
+        raise ConfigError(f"{where}: {shown} is not a valid name; use 1-128 letters, digits, '.', '_' or '-', "
+                          "starting with a letter or digit, e.g. nine-rooms")
+    return value
 
 
 def check_number(value: Any, where: str, meta: dict[str, Any], whole: bool) -> float | int:

@@ -101,14 +101,9 @@ class AAVI:
         ev = self._spec("evaluate", {"episodes": self.task.evaluation.episodes, "samples": samples, "round": i},
                         {"plan": plan.key, "policies": policies}, "", i)
         self.scheduler.run_batch([ev])
-        row = self.store_read(ev.key).iloc[0]
+        row = self.store.read(ev.key).iloc[0]
         self.echo(f"round {i:>2}/{rounds}  samples {samples:>11,}  success {row.success_rate:.3f}  "
                   f"return {row.discounted_return:.3f}  wall {self.scheduler.wall_of(ev.key):6.1f}s  plan {row.plan}")
-
-    def store_read(self, key: str) -> pd.DataFrame:
-        df = self.store.read(key)
-        assert isinstance(df, pd.DataFrame)
-        return df
 
     def run(self, policies: list[str] | None = None, distribution: str | None = None) -> pd.DataFrame:
         """All rounds; ``policies`` and ``distribution`` seed the first round (fine-tuning stored options)."""

@@ -65,6 +65,7 @@ class RegionSet:
         first = [self.initial, self.goal] if self.initial != self.goal else [self.initial]
         self.priority = np.array([*first, *rest])
         self._low_p, self._high_p = self.low[self.priority], self.high[self.priority]
+        self.centres = [r.centre for r in self.regions]  # computed once: the rollouts' hot path reads them
 
     def __len__(self) -> int:
         return len(self.regions)
@@ -97,7 +98,7 @@ class RegionSet:
 
     def sample_centre(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:
         """Uniform in the square of side ``centre_side`` at the region centre (facts §1.10)."""
-        c = self.regions[region].centre
+        c = self.centres[region]
         return c + rng.uniform(-self.centre_side / 2, self.centre_side / 2, size=(n, len(c)))
 
     def sample_uniform(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:

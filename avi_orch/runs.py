@@ -16,10 +16,12 @@ import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
+from avi_orch.config import check_name
 from avi_orch.graph import AAVI, expected_jobs, option_name
 from avi_orch.learners import LEARNERS
 from avi_orch.progress import progress_printer
@@ -45,22 +47,40 @@ class RunFailed(RuntimeError):
 
 
 @contextmanager
-def run_lock(store: Store, run: str) -> Iterator[None]:
-    """One coordinator per run: a second ``avi-orch run`` on the same run is refused."""
-    path = store.root / "runs" / run / "lock"
+def _flock(path: Path, mode: int, busy: str) -> Iterator[Any]:
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
+    with open(path, "a+") as f:
         try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(f, mode | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise RunError(f"run {run!r} is already running in another process (lock {path}); "
-                           "wait for it or pick another --name") from None
-        f.write(str(os.getpid()))
-        f.flush()
+            raise RunError(busy) from None
         try:
-            yield
+            yield f
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@contextmanager
+def run_lock(store: Store, run: str) -> Iterator[None]:
+    """One coordinator per run (a second ``avi-orch run`` on the same run is refused), and no
+    ``gc`` while any run is running: runs share the store's lock, ``gc`` takes it alone."""
+    path = store.run_dir(run) / "lock"
+    with _flock(store.root / "lock", fcntl.LOCK_SH, f"'avi-orch gc' is cleaning {store.root}; run again when it "
+                "has finished"), \
+            _flock(path, fcntl.LOCK_EX, f"run {run!r} is already running in another process (lock {path}); "
+                   "wait for it or pick another --name") as f:
+        f.truncate(0)
+        f.write(str(os.getpid()))
+        f.flush()
+        yield
+
+
+@contextmanager
+def gc_lock(store: Store) -> Iterator[None]:
+    """The store to itself: refused while any run (or sweep) is running in it."""
+    with _flock(store.root / "lock", fcntl.LOCK_EX, f"a run is running in {store.root}; 'avi-orch gc' could delete "
+                "what it is about to use, so wait for it to finish (or stop it) and run gc again"):
+        yield
 
 
 def prepare_run(store: Store, task: Task, run: str, force: bool = False, options_from: str | None = None) -> float:
@@ -117,8 +137,8 @@ def execute_run(req: RunRequest, echo: Echo) -> tuple[str, pd.DataFrame]:
     if req.options_from is not None:
         available, distribution, source = final_options(store, req.options_from)
         task, policies = fit_options(task, source, available, req.options_from, echo)
-    run = req.name = req.name or (f"{task.name}-from-{req.options_from}" if req.options_from
-                                  else default_run_name(task))
+    run = req.name = check_name(req.name, "--name") if req.name is not None else (
+        f"{task.name}-from-{req.options_from}" if req.options_from else default_run_name(task))
     n_workers = default_workers() if req.workers is None else req.workers
     if req.dask:
         factory: Callable[[], Executor] = lambda: DaskExecutor(req.dask)  # noqa: E731
@@ -180,7 +200,7 @@ def run_status(store: Store, run: str) -> str:
     stage_refs = refs[refs.stage.isin(list(STAGES))]
     done_keys = {k for k in stage_refs.key if (ref := store.ref(k)) is not None and store.intact(ref)}
     stale = [k for k in done_keys if _made_by_other_code(store, k)]
-    running_file = store.root / "runs" / run / "running.json"
+    running_file = store.run_dir(run) / "running.json"
     running = json.loads(running_file.read_text()) if running_file.exists() and info["status"] == "running" else []
     failed = jobs[jobs.status == "failed"]
     lines = [
@@ -329,5 +349,20 @@ def prunable_kinds() -> list[str]:
     return sorted({kind for name in LEARNERS.available() for kind in LEARNERS.get(name).prunable})
 
 
-__all__ = ["RunError", "RunFailed", "RunRequest", "StoreError", "default_run_name", "execute_run", "final_options",
-           "fit_options", "prepare_run", "prunable_kinds", "run_lock", "run_status", "run_sweep", "sweep_tasks"]
+__all__ = [
+    "RunError",
+    "RunFailed",
+    "RunRequest",
+    "StoreError",
+    "default_run_name",
+    "execute_run",
+    "final_options",
+    "fit_options",
+    "gc_lock",
+    "prepare_run",
+    "prunable_kinds",
+    "run_lock",
+    "run_status",
+    "run_sweep",
+    "sweep_tasks",
+]

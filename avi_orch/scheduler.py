@@ -66,10 +66,12 @@ class InlineExecutor(Executor):
         _pin_torch_threads()
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
+        """Run ``fn`` now. Ctrl-C and SIGTERM (``KeyboardInterrupt``) stop it at once and propagate:
+        they are not a job's failure."""
         future: Future = Future()
         try:
             future.set_result(fn(*args, **kwargs))
-        except BaseException as exc:
+        except Exception as exc:
             future.set_exception(exc)
         return future
 
@@ -132,6 +134,14 @@ def _input_refs(spec: JobSpec) -> list[ArtifactRef]:
             if ref is not None]
 
 
+def _finished(fut: Future) -> JobResult | None:
+    """The result of a future that finished its job successfully; None otherwise."""
+    if not fut.done() or fut.cancelled() or fut.exception() is not None:
+        return None
+    result = fut.result()
+    return result if result.ref is not None else None
+
+
 class JobFailed(RuntimeError):
     def __init__(self, spec: JobSpec, error: str) -> None:
         last = error.strip().splitlines()[-1] if error.strip() else "unknown error"
@@ -168,7 +178,7 @@ class Scheduler:
         self.checkpoint_every = checkpoint_every
         self.checkpoint_steps = checkpoint_steps
         self._progress: dict[str, str] = {}  # key -> last progress record seen
-        self.state_file = store.root / "runs" / run / "running.json"
+        self.state_file = store.run_dir(run) / "running.json"
         self.owns_executor = owns_executor  # False when runs of a sweep share one pool
 
     def wall(self) -> float:
@@ -296,8 +306,12 @@ class Scheduler:
                     self._event("done", outcomes[spec.key], len(outcomes), len(specs))
         except KeyboardInterrupt:
             terminate_workers(self.executor)
-            for spec in futures.values():
-                self._record(spec, None, "interrupted", "interrupted by the user", started.get(spec.key))
+            for fut, spec in futures.items():
+                result = _finished(fut)
+                if result is not None:  # done before the interrupt (inline jobs, or not yet collected): keep it
+                    self._commit(spec, result)
+                else:
+                    self._record(spec, None, "interrupted", "interrupted by the user", started.get(spec.key))
             raise
         return [outcomes[s.key] for s in specs]
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import tomli_w
 
-from avi_orch.config import ConfigError, as_table, build, check_keys, check_number, setting
+from avi_orch.config import ConfigError, as_table, build, check_keys, check_name, check_number, setting
 from avi_orch.families import FAMILIES
 from avi_orch.learners import LEARNERS
 from avi_orch.regions import Edges, RegionSet, reachable
@@ -111,9 +111,9 @@ class Task:
 def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None = None) -> Task:
     """A validated task from a parsed TOML document (``text``: its source, else the document dumped)."""
     check_keys(raw, "", TOP_LEVEL)
-    name = raw.get("name")
-    if not isinstance(name, str) or not name:
+    if "name" not in raw:
         raise TaskError("name: missing; give the task a name, e.g. name = \"nine-rooms\"")
+    name = check_name(raw["name"], "name")
     seed = check_number(raw.get("seed", 0), "seed", {"ge": 0}, whole=True)
     algorithm = raw.get("algorithm", "a-avi")
     if algorithm not in ALGORITHMS:

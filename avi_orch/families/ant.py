@@ -56,7 +56,7 @@ class AntProblem(Problem):
         """An episode ends on entering any region other than ``source`` or after ``option_horizon + 1``
         steps (facts §6.1)."""
         batch, regions = self.batch, self.regions
-        centre = regions.regions[target].centre
+        centre = regions.centres[target]
         state = batch.reset(starts, rng)
         b = len(state)
         alive = np.ones(b, dtype=bool)

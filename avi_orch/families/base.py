@@ -77,7 +77,7 @@ class EdgeMDP(ABC):
 
     def __init__(self, problem: Problem, source: int, target: int) -> None:
         self.source, self.target, self.max_steps = source, target, problem.option_horizon
-        self.target_centre = problem.regions.regions[target].centre
+        self.target_centre = problem.regions.centres[target]
 
     @abstractmethod
     def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -70,7 +70,7 @@ class RoomsProblem(Problem):
         ``option_horizon + 1`` moves (the reference's counter, Q6). ``include_final`` also counts the
         final state in ``closest`` (the reference does not, Q7)."""
         geometry, regions = self.geometry, self.regions
-        target_centre = regions.regions[target].centre
+        target_centre = regions.centres[target]
         b = len(starts)
         s = starts.astype(float, copy=True)
         alive = np.ones(b, dtype=bool)

@@ -93,7 +93,26 @@ class ARSProgress:
     iteration: int = 0
     samples: int = 0
     stats: RunningStats | None = None
-    history: list[dict[str, float]] | None = None  # one row of training statistics per iteration
+    trace: dict[str, np.ndarray] | None = None  # per iteration and rollout: what ``statistics`` summarises
+
+
+TRACED = ("objective", "success", "crashed", "closest", "steps")
+
+
+def statistics(progress: ARSProgress) -> pd.DataFrame:
+    """The training statistics of the iterations so far: one row per iteration, summarised in one
+    vectorised pass at the end (recording costs the hot loop only array assignments)."""
+    n, t = progress.iteration, progress.trace
+    assert t is not None
+    return pd.DataFrame({
+        "iteration": np.arange(1, n + 1),
+        "samples": np.cumsum(t["steps"][:n].sum(1)).astype(np.int64),
+        "objective_mean": t["objective"][:n].mean(1),
+        "objective_max": t["objective"][:n].max(1),
+        "success": t["success"][:n].mean(1),
+        "crash": t["crashed"][:n].mean(1),
+        "distance": -t["closest"][:n].mean(1),
+    })
 
 
 class PerturbedPolicies:
@@ -127,8 +146,8 @@ def train_ars(
     if progress is None:
         progress = ARSProgress(stats=RunningStats(policy.sizes[0]) if config.normalization == "per-dimension"
                                else None)
-    if progress.history is None:
-        progress.history = []
+    if progress.trace is None:
+        progress.trace = {k: np.zeros((config.iterations, 2 * n)) for k in TRACED}
     stats = progress.stats
     while progress.iteration < config.iterations:
         delta = rng.standard_normal((n, policy.dim))
@@ -149,11 +168,8 @@ def train_ars(
             stats.push(ro.visited)
             policy.obs_mean, policy.obs_std = stats.mean_std()
         progress.iteration += 1
-        progress.history.append({
-            "iteration": progress.iteration, "samples": progress.samples, "objective_mean": float(r.mean()),
-            "objective_max": float(r.max()), "objective_std_top": float(sigma),
-            "success": float((ro.final_region == target).mean()), "crash": float(ro.crashed.mean()),
-            "distance": float(-ro.closest.mean())})
+        for key, value in zip(TRACED, (r, ro.final_region == target, ro.crashed, ro.closest, ro.steps), strict=True):
+            progress.trace[key][progress.iteration - 1] = value
         if on_iteration is not None:
             on_iteration(policy, progress)
     return policy, progress
@@ -189,15 +205,15 @@ class ARS(Learner):
             saved = every > 0 and prog.iteration % every == 0 and prog.iteration < cfg.iterations
             if saved:
                 self._save(job, p, prog, rng)
-            job.report({"unit": "iterations", "done": prog.iteration, "total": cfg.iterations,
-                        "success": prog.history[-1]["success"]}, saved)
+            job.report(lambda: {"unit": "iterations", "done": prog.iteration, "total": cfg.iterations,
+                                "success": float(prog.trace["success"][prog.iteration - 1].mean())}, saved)
 
         policy, progress = train_ars(policy, cfg, problem, job.source, job.target, job.starts, rng, progress,
                                      on_iteration)
         meta: dict[str, Any] = {"samples": progress.samples}
         if resumed_from is not None:
             meta["resumed_from_iteration"] = resumed_from
-        return TrainOutput(policy.state_dict(), meta, pd.DataFrame(progress.history))
+        return TrainOutput(policy.state_dict(), meta, statistics(progress))
 
     def actor(self, state: dict[str, Any], problem: Problem) -> Actor:
         policy = MLPPolicy.from_state_dict(state)
@@ -208,7 +224,8 @@ class ARS(Learner):
     def _save(job: TrainJob, policy: MLPPolicy, progress: ARSProgress, rng: np.random.Generator) -> None:
         state: dict[str, Any] = {f"policy.{k}": v for k, v in policy.state_dict().items()}
         state |= {"iteration": progress.iteration, "samples": progress.samples,
-                  "rng": json.dumps(rng.bit_generator.state), "history": json.dumps(progress.history)}
+                  "rng": json.dumps(rng.bit_generator.state)}
+        state |= {f"trace.{k}": torch.from_numpy(v.copy()) for k, v in progress.trace.items()}
         if progress.stats is not None:
             state |= {"stats.n": progress.stats.n, "stats.total": torch.from_numpy(progress.stats.total.copy()),
                       "stats.total_sq": torch.from_numpy(progress.stats.total_sq.copy())}
@@ -229,4 +246,5 @@ class ARS(Learner):
             stats.n = state["stats.n"]
             stats.total, stats.total_sq = state["stats.total"].numpy().copy(), state["stats.total_sq"].numpy().copy()
         rng.bit_generator.state = json.loads(state["rng"])
-        return policy, ARSProgress(state["iteration"], state["samples"], stats, json.loads(state["history"]))
+        trace = {k: state[f"trace.{k}"].numpy().copy() for k in TRACED}
+        return policy, ARSProgress(state["iteration"], state["samples"], stats, trace)

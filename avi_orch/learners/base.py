@@ -37,8 +37,9 @@ class TrainJob:
     checkpoint: Path | None = None  # where within-job checkpoints go (stem; a learner adds suffixes)
     checkpoint_iterations: int = 0  # iteration-based learners: iterations between checkpoints (0: none)
     checkpoint_steps: int = 0  # step-based learners: env steps between checkpoints (0: none)
-    # progress for the coordinator: report(record, now) writes at most once a second unless ``now``
-    report: Callable[[dict[str, Any], bool], None] = lambda record, now=False: None
+    # progress for the coordinator: report(make_record, now) writes make_record() at most once a second
+    # (always when ``now``); the record is only built when it is written, so calling it is cheap
+    report: Callable[[Callable[[], dict[str, Any]], bool], None] = lambda make_record, now=False: None
 
     def checkpoint_files(self, *suffixes: str) -> list[Path]:
         assert self.checkpoint is not None

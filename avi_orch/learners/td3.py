@@ -329,8 +329,8 @@ class TD3Learner(Learner):
             if saved:
                 self._save(job, agent, p)
                 last_checkpoint = p.steps
-            job.report({"unit": "steps", "done": p.steps, "total": cfg.steps, "episodes": p.episodes,
-                        "success": p.recent_success}, saved)
+            job.report(lambda: {"unit": "steps", "done": p.steps, "total": cfg.steps, "episodes": p.episodes,
+                                "success": p.recent_success}, saved)
 
         train_td3(agent, env, job.starts, progress, cfg.warmup if first_round else 0, cfg.steps, on_episode)
         meta: dict[str, Any] = {"samples": progress.steps, "episodes": progress.episodes,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -19,10 +20,9 @@ import numpy as np
 import pandas as pd
 
 from avi_orch.families import FAMILIES
-from avi_orch.families.base import Actor, Problem, StartStates, TaskRollouts
+from avi_orch.families.base import Actor, Problem, StartStates
 from avi_orch.learners import LEARNERS
 from avi_orch.learners.base import Learner
-from avi_orch.planning import plan_path
 from avi_orch.store.payloads import ArtifactRef, read_payload
 
 
@@ -129,27 +129,13 @@ def option_choice(problem: Problem, plan_df: pd.DataFrame) -> np.ndarray:
     return np.array([index.get((q, int(j)), -1) for q, j in enumerate(plan_df["option"])])
 
 
-def evaluation_frame(spec: JobSpec, problem: Problem, plan_df: pd.DataFrame, ro: TaskRollouts) -> pd.DataFrame:
-    """The evaluations row of a round from the final-task episodes ``ro``."""
-    path = plan_path(plan_df["option"].to_numpy(), problem.edges, problem.regions.initial)
-    return pd.DataFrame([{
-        "iteration": spec.round,
-        "samples": int(spec.config["samples"]),
-        "success_rate": float(ro.reached.mean()),
-        "discounted_return": float(ro.discounted_return(problem.gamma).mean()),
-        "crash_rate": float(ro.crashed.mean()),
-        "episodes": int(spec.config["episodes"]),
-        "plan": " -> ".join(problem.regions.names[q] for q in path),
-        "estimated_value": float(plan_df["value"].iloc[problem.regions.initial]),
-    }])
-
-
 def progress_reporter(spec: JobSpec, every: float = 1.0):
-    """``report(record, now)``: writes the job's progress file at most once per ``every`` seconds
-    (always when ``now``), for the coordinator to show. It never affects the job's numbers."""
-    last = [-float("inf")]
+    """``report(make_record, now)``: writes ``make_record()`` to the job's progress file at most once
+    per ``every`` seconds (always when ``now``), for the coordinator to show; a job shorter than that
+    writes none. It never affects the job's numbers."""
+    last = [time.monotonic()]
 
-    def report(record: dict[str, Any], now: bool = False) -> None:
+    def report(make_record: Callable[[], dict[str, Any]], now: bool = False) -> None:
         t = time.monotonic()
         if not now and t - last[0] < every:
             return
@@ -157,7 +143,7 @@ def progress_reporter(spec: JobSpec, every: float = 1.0):
         path = spec.progress_file
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(record))
+        tmp.write_text(json.dumps(make_record()))
         os.replace(tmp, path)
 
     return report

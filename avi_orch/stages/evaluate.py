@@ -4,8 +4,11 @@ the initial region's sampler (not counted as samples, facts §7.1)."""
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 
-from avi_orch.stages.common import JobSpec, StageOutput, actors, evaluation_frame, load, option_choice, problem_of
+from avi_orch.families.base import Problem, TaskRollouts
+from avi_orch.planning import plan_path
+from avi_orch.stages.common import JobSpec, StageOutput, actors, load, option_choice, problem_of
 
 
 def run(spec: JobSpec) -> StageOutput:
@@ -16,3 +19,18 @@ def run(spec: JobSpec) -> StageOutput:
     starts = problem.initial_starts(problem.regions.initial, spec.config["episodes"], rng)
     ro = problem.task_rollouts(options, option_choice(problem, plan_df), starts, rng)
     return StageOutput(evaluation_frame(spec, problem, plan_df, ro), {"samples": 0})
+
+
+def evaluation_frame(spec: JobSpec, problem: Problem, plan_df: pd.DataFrame, ro: TaskRollouts) -> pd.DataFrame:
+    """The evaluations row of a round from the final-task episodes ``ro``."""
+    path = plan_path(plan_df["option"].to_numpy(), problem.edges, problem.regions.initial)
+    return pd.DataFrame([{
+        "iteration": spec.round,
+        "samples": int(spec.config["samples"]),
+        "success_rate": float(ro.reached.mean()),
+        "discounted_return": float(ro.discounted_return(problem.gamma).mean()),
+        "crash_rate": float(ro.crashed.mean()),
+        "episodes": int(spec.config["episodes"]),
+        "plan": " -> ".join(problem.regions.names[q] for q in path),
+        "estimated_value": float(plan_df["value"].iloc[problem.regions.initial]),
+    }])

@@ -32,7 +32,16 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from avi_orch.store.payloads import FORMATS, ArtifactRef, ChecksumError, StoreError, read_payload, sha256_of
+from avi_orch.config import NAME_PATTERN
+from avi_orch.store.payloads import (
+    FORMATS,
+    ArtifactRef,
+    ChecksumError,
+    StoreError,
+    payload_path,
+    read_payload,
+    sha256_of,
+)
 
 PRUNED = "pruned"  # the format of a catalog row whose payload was pruned (``gc --replays``)
 
@@ -128,11 +137,11 @@ class Store:
 
     def intact(self, ref: ArtifactRef) -> bool:
         """Whether the payload exists and matches its size and checksum (changes nothing)."""
-        path = self.root / ref.path
+        path = payload_path(self.root, ref)
         return path.exists() and path.stat().st_size == ref.bytes and sha256_of(path) == ref.sha256
 
     def quarantine(self, ref: ArtifactRef) -> None:
-        path = self.root / ref.path
+        path = payload_path(self.root, ref)
         if path.exists():
             shutil.move(str(path), self.root / "quarantine" / f"{ref.key}.{int(time.time())}{FORMATS[ref.format]}")
         self._db.execute("DELETE FROM artifacts WHERE key=?", (ref.key,))
@@ -140,7 +149,8 @@ class Store:
     def read(self, key: str) -> pd.DataFrame | dict[str, Any]:
         ref = self.ref(key)
         if ref is None:
-            raise StoreError(f"no artifact with key {key}")
+            raise StoreError(f"no artifact with key {key} in the catalog (a damaged one is quarantined and "
+                             "forgotten); 'avi-orch resume RUN' recomputes what a run is missing")
         try:
             return read_payload(self.root, ref)
         except ChecksumError:
@@ -153,17 +163,23 @@ class Store:
         row = cur.fetchone()
         return dict(zip([c[0] for c in cur.description], row, strict=True)) if row else None
 
+    def run_dir(self, name: str) -> Path:
+        """The folder of run ``name`` (a name that could leave ``runs/`` is refused)."""
+        if not NAME_PATTERN.fullmatch(name) or ".." in name:
+            raise StoreError(f"run name {name[:40]!r} is not valid; use letters, digits, '.', '_' or '-'")
+        return self.root / "runs" / name
+
     def create_run(self, name: str, task_name: str, task_hash: str, seed: int, task_toml: str,
                    options_from: str | None = None) -> None:
+        run_dir = self.run_dir(name)
         self._db.execute("INSERT INTO runs VALUES (?,?,?,?,?,?,?,?)",
                          (name, task_name, task_hash, seed, task_toml, time.time(), "running", options_from))
-        run_dir = self.root / "runs" / name
         (run_dir / "jobs").mkdir(parents=True, exist_ok=True)
         (run_dir / "task.toml").write_text(task_toml)
 
     def update_run_task(self, name: str, task_hash: str, seed: int, task_toml: str) -> None:
         self._db.execute("UPDATE runs SET task_hash=?, seed=?, task=? WHERE name=?", (task_hash, seed, task_toml, name))
-        (self.root / "runs" / name / "task.toml").write_text(task_toml)
+        (self.run_dir(name) / "task.toml").write_text(task_toml)
 
     def set_status(self, name: str, status: str) -> None:
         self._db.execute("UPDATE runs SET status=? WHERE name=?", (status, name))
@@ -189,7 +205,7 @@ class Store:
 
     def log_job(self, run: str, record: dict[str, Any]) -> None:
         """Append one execution attempt to the run's job log (one Parquet file, atomically)."""
-        jobs = self.root / "runs" / run / "jobs"
+        jobs = self.run_dir(run) / "jobs"
         jobs.mkdir(parents=True, exist_ok=True)
         name = f"{time.time_ns()}-{record['kind']}-{record['key'][:12]}-a{record['attempt']}.parquet"
         tmp = self.root / "tmp" / f"jobs.{os.getpid()}.{name}"
@@ -221,7 +237,7 @@ class Store:
         for key in keys:
             ref = self.ref(key)
             if ref is not None and ref.format != PRUNED:
-                (self.root / ref.path).unlink(missing_ok=True)
+                payload_path(self.root, ref).unlink(missing_ok=True)
                 self._db.execute("UPDATE artifacts SET format=?, bytes=0 WHERE key=?", (PRUNED, key))
 
     def pruned(self, key: str) -> bool:
@@ -232,7 +248,8 @@ class Store:
         for key in keys:
             ref = self.ref(key)
             if ref is not None:
-                (self.root / ref.path).unlink(missing_ok=True)
+                if ref.format != PRUNED:
+                    payload_path(self.root, ref).unlink(missing_ok=True)
                 self._db.execute("DELETE FROM artifacts WHERE key=?", (key,))
 
     def refs(self, stage: str, run: str | None = None) -> pd.DataFrame:

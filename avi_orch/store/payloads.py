@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,15 +86,37 @@ def write_payload(root: str | Path, kind: str, key: str, payload: pd.DataFrame |
     return ArtifactRef(key, kind, fmt, rel, sha256_of(final), final.stat().st_size)
 
 
+KEY = re.compile(r"[0-9a-f]{32}")
+KIND = re.compile(r"[a-z][a-z_]{0,31}")
+
+
+def payload_path(root: str | Path, ref: ArtifactRef) -> Path:
+    """Where ``ref``'s payload lies: always ``objects/<kind>/<k[:2]>/<k><ext>`` under the store. A catalog
+    row that says otherwise (``../file``, an absolute path) is damage, never a path to follow."""
+    if not (KEY.fullmatch(ref.key) and KIND.fullmatch(ref.kind) and ref.format in FORMATS
+            and ref.path == object_path(ref.kind, ref.key, ref.format)):
+        raise StoreError(f"the catalog row of artifact {ref.key[:40]!r} is damaged (path {ref.path[:80]!r}); "
+                         "run 'avi-orch fsck' to check the store")
+    return Path(root) / ref.path
+
+
 def read_payload(root: str | Path, ref: ArtifactRef) -> pd.DataFrame | dict[str, Any]:
     """Read and checksum-verify a payload. Torch files load with ``weights_only=True``."""
-    path = Path(root) / ref.path
+    path = payload_path(root, ref)
     try:
         data = path.read_bytes()
     except FileNotFoundError:
         raise ChecksumError(f"artifact {ref.kind}/{ref.key} is missing at {ref.path}") from None
     if hashlib.sha256(data).hexdigest() != ref.sha256:
         raise ChecksumError(f"artifact {ref.kind}/{ref.key} fails its checksum ({ref.path})")
+    try:
+        return _decode(data, ref)
+    except Exception as exc:  # bytes that match the checksum but do not load: a payload never written by us
+        raise ChecksumError(f"artifact {ref.kind}/{ref.key} ({ref.path}) cannot be loaded safely "
+                            f"({type(exc).__name__}); it is not an avi-orch payload") from None
+
+
+def _decode(data: bytes, ref: ArtifactRef) -> pd.DataFrame | dict[str, Any]:
     if ref.format == "parquet":
         return pq.read_table(io.BytesIO(data)).to_pandas()
     if ref.format == "npz":

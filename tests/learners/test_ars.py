@@ -1,7 +1,7 @@
 import numpy as np
 
 from avi_orch.families.rooms import RoomsProblem
-from avi_orch.learners.ars import ARSConfig, PerturbedPolicies, RunningStats, train_ars
+from avi_orch.learners.ars import ARSConfig, PerturbedPolicies, RunningStats, statistics, train_ars
 from avi_orch.learners.policy import MLPPolicy
 from avi_orch.task import parse_task
 
@@ -29,8 +29,9 @@ def test_ars_improves_a_simple_edge():
     after = success_rate(policy, problem, 1, 3, np.random.default_rng(0))
     assert before < 0.2 and after > 0.8
     assert 40 * 60 <= progress.samples <= 40 * 60 * 21
-    assert [row["iteration"] for row in progress.history] == list(range(1, 41))  # one statistics row each
-    assert progress.history[-1]["success"] > progress.history[0]["success"]
+    stats = statistics(progress)
+    assert stats.iteration.tolist() == list(range(1, 41))  # one statistics row per iteration
+    assert stats.samples.iloc[-1] == progress.samples and stats.success.iloc[-1] > stats.success.iloc[0]
 
 
 def test_ars_counts_every_perturbation_step(monkeypatch):

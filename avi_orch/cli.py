@@ -15,7 +15,7 @@ from typing import NoReturn
 
 import click
 
-from avi_orch.config import check_number
+from avi_orch.config import check_name, check_number
 from avi_orch.families import FAMILIES
 from avi_orch.progress import setup_logging
 from avi_orch.reports import bound_report, evaluation_summary, format_table
@@ -31,7 +31,8 @@ from avi_orch.runs import (
     sweep_tasks,
 )
 from avi_orch.scheduler import default_workers, process_pool, terminate_workers
-from avi_orch.store import StoreError
+from avi_orch.store import PRUNED, StoreError
+from avi_orch.store.payloads import payload_path
 from avi_orch.tables import TABLES, ResultStore, open_store, table
 from avi_orch.task import Task, TaskError, load_task, parse_task
 
@@ -107,6 +108,24 @@ def _execution_options(f):
     return f
 
 
+EXECUTION_BOUNDS = {"workers": {"ge": 0, "le": 1024}, "job_timeout": {"gt": 0}, "checkpoint_every": {"ge": 0},
+                    "checkpoint_steps": {"ge": 0}, "max_attempts": {"ge": 1, "le": 100}}
+
+
+def _check_options(name: str | None, seed: int | None, execution: dict[str, object]) -> None:
+    """Every option checked before anything is written (the store is opened after this)."""
+    try:
+        if name is not None:
+            check_name(name, "--name")
+        if seed is not None:
+            check_number(seed, "--seed", {"ge": 0}, whole=True)
+        for key, bounds in EXECUTION_BOUNDS.items():
+            if execution.get(key) is not None:
+                check_number(execution[key], "--" + key.replace("_", "-"), bounds, whole=key != "job_timeout")
+    except TaskError as exc:
+        _fail(str(exc))
+
+
 def _store(path: str, create: bool = False) -> ResultStore:
     try:
         return open_store(path, create=create)
@@ -131,6 +150,7 @@ def _task(task_file: str) -> Task:
 def run(task_file: str, store_path: str, name: str | None, seed: int | None, force: bool, **execution: object) -> None:
     """Run TASK_FILE with A-AVI (running it again resumes)."""
     task = _task(task_file)
+    _check_options(name, seed, execution)
     _execute(RunRequest(task, _store(store_path, create=True), name, force=force, **execution), seed)
 
 
@@ -140,6 +160,7 @@ def run(task_file: str, store_path: str, name: str | None, seed: int | None, for
 @_execution_options
 def resume(run_name: str, store_path: str, **execution: object) -> None:
     """Resume RUN_NAME from the task stored with it."""
+    _check_options(None, None, execution)
     store = _store(store_path)
     info = store.run_info(run_name)
     if info is None:
@@ -167,6 +188,7 @@ def plan(task_file: str, options_from: str, store_path: str, name: str | None, a
          **execution: object) -> None:
     """Re-plan TASK_FILE with the options learned by another run."""
     task = _task(task_file)
+    _check_options(name, None, execution)
     _execute(RunRequest(task, _store(store_path), name, force=force, options_from=options_from, **execution),
              algorithm=algorithm)
 
@@ -194,13 +216,17 @@ def gc(store_path: str, yes: bool, replays: bool) -> None:
     try:
         with gc_lock(store):
             _collect_garbage(store, yes, replays)
-    except RunError as exc:
+    except (RunError, StoreError) as exc:
         _fail(str(exc))
 
 
 def _collect_garbage(store: ResultStore, yes: bool, replays: bool) -> None:
     orphans = store.unreferenced()
     stale = store.superseded(prunable_kinds()) if replays else orphans.iloc[:0]
+    for key in [*orphans.key, *stale.key]:  # every path checked before anything is deleted
+        ref = store.ref(key)
+        if ref is not None and ref.format != PRUNED:
+            payload_path(store.root, ref)
     for row in [*orphans.itertuples(), *stale.itertuples()]:
         click.echo(f"{row.kind:12} {row.key}  {row.bytes:>10,} B  {row.path}")
     total = int(orphans["bytes"].sum() + stale["bytes"].sum())
@@ -266,6 +292,8 @@ def export(run_name: str, store_path: str, to_dir: str) -> None:
             click.echo(f"{out / (name + '.parquet')}: {len(df)} rows")
     except StoreError as exc:
         _fail(str(exc))
+    except OSError as exc:
+        _fail(f"--to {to_dir}: cannot write there ({exc.strerror})")
 
 
 @main.command()
@@ -279,9 +307,11 @@ def plot(runs_: tuple[str, ...], store_path: str, x_axis: str, y_axis: str, outp
     from avi_orch.figures import plot_curves
 
     try:
-        data = plot_curves(open_store(store_path), list(runs_), output, x_axis, y_axis)
+        data = plot_curves(_store(store_path), list(runs_), output, x_axis, y_axis)
     except (StoreError, ValueError) as exc:
         _fail(str(exc))
+    except OSError as exc:
+        _fail(f"-o {output}: cannot write the figure ({exc.strerror})")
     click.echo(f"wrote {output}: {data.task.nunique()} curves, {len(data)} points")
 
 
@@ -296,9 +326,12 @@ def show(run_name: str, store_path: str, iteration: int | None, trajectories: in
     from avi_orch.figures import show_map
 
     try:
-        drawn = show_map(open_store(store_path), run_name, output, iteration, trajectories)
+        check_number(trajectories, "--trajectories", {"ge": 0, "le": 1000}, whole=True)
+        drawn = show_map(_store(store_path), run_name, output, iteration, trajectories)
     except (StoreError, ValueError) as exc:
         _fail(str(exc))
+    except OSError as exc:
+        _fail(f"-o {output}: cannot write the map ({exc.strerror})")
     click.echo(f"wrote {output}: round {drawn['iteration']}, plan "
                + " -> ".join([e[0] for e in drawn["plan_edges"]] + [drawn["plan_edges"][-1][1]]
                              if drawn["plan_edges"] else ["(none)"]))
@@ -333,6 +366,7 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
         tasks = sweep_tasks(base, seed_list, list(overrides), task_file)
     except TaskError as exc:
         _fail(str(exc))
+    _check_options(None, None, {"workers": workers})
     n_workers = default_workers() if workers is None else workers
     executor = process_pool(n_workers)
     click.echo(f"sweep: {len(tasks)} runs of {base.name} on {n_workers} workers, store {store_path}")

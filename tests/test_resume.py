@@ -28,8 +28,8 @@ def cli(*args, **kw):
     return [sys.executable, "-m", "avi_orch.cli", *map(str, args)]
 
 
-def run_cli(*args, timeout=300):
-    return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout)
+def run_cli(*args, timeout=300, **kw):
+    return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout, **kw)
 
 
 def tables(store_path, run):

@@ -7,6 +7,7 @@ with exit status 2 for bad input and 1 for a run whose job kept failing; Ctrl-C 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import signal
 import sys
@@ -31,13 +32,13 @@ from avi_orch.runs import (
     sweep_tasks,
 )
 from avi_orch.scheduler import default_workers, process_pool, terminate_workers
-from avi_orch.store import PRUNED, StoreError
+from avi_orch.store import PRUNED, DiskFull, StoreError
 from avi_orch.store.payloads import payload_path
 from avi_orch.tables import TABLES, ResultStore, open_store, table
 from avi_orch.task import Task, TaskError, load_task, parse_task
 
 store_option = click.option("--store", "store_path", default="artifacts", show_default=True,
-                            type=click.Path(file_okay=False), help="Artifact store folder.")
+                            help="Artifact store folder.")  # checked by the store: one line if it is a file
 
 
 def _fail(message: str, code: int = 2) -> NoReturn:
@@ -70,10 +71,10 @@ def _execute(req: RunRequest, seed: int | None = None, algorithm: str | None = N
             req.task = dataclasses.replace(req.task, algorithm=algorithm)
     except TaskError as exc:
         _fail(str(exc))
-    req.store.clean_tmp()
     req.tty = sys.stdout.isatty()
     signal.signal(signal.SIGTERM, _terminate)
     try:
+        req.store.clean_tmp()
         run, evaluations = execute_run(req, click.echo)
     except KeyboardInterrupt:
         name = req.name or "RUN"
@@ -82,8 +83,16 @@ def _execute(req: RunRequest, seed: int | None = None, algorithm: str | None = N
     except RunFailed as exc:
         click.echo(exc.detail, err=True)
         _fail(str(exc), 1)
+    except DiskFull as exc:  # a failed run, not bad input: the run is marked interrupted
+        _fail(str(exc), 1)
     except (RunError, StoreError, TaskError) as exc:
         _fail(str(exc))
+    except OSError as exc:  # outside the store's own methods (a run's lock, the scheduler's state file)
+        where = exc.filename or req.store.root
+        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+            _fail(f"cannot write {where} ({exc.strerror}); check that {req.store.root} is a writable folder")
+        _fail(f"the run stopped: {exc.strerror or exc} ({where}); "
+              f"'avi-orch resume {req.name or 'RUN'} --store {req.store.root}' goes on from there", 1)
     click.echo("")
     if req.task.algorithm == "r-avi":
         plans = table(req.store, "plans", run=run)
@@ -129,8 +138,10 @@ def _check_options(name: str | None, seed: int | None, execution: dict[str, obje
 def _store(path: str, create: bool = False) -> ResultStore:
     try:
         return open_store(path, create=create)
-    except StoreError as exc:
-        _fail(str(exc))
+    except StoreError as exc:  # a full disk is a failure, not bad input
+        _fail(str(exc), 1 if isinstance(exc, DiskFull) else 2)
+    except OSError as exc:  # the store's folder itself cannot be made or read
+        _fail(f"--store {path}: {exc.strerror or exc}")
 
 
 def _task(task_file: str) -> Task:
@@ -408,6 +419,27 @@ def check(task_file: str) -> None:
                f"initial {names[task.initial]}, goal {names[task.goal]}")
     for q, out in enumerate(task.edges):
         click.echo(f"  {names[q]} -> {', '.join(names[t] for t in out) or '(sink)'}")
+
+
+@main.command()
+@store_option
+@click.option("--rebuild", is_flag=True,
+              help="Rebuild the catalog from the payloads' manifests (each payload verified first; damaged ones "
+                   "are quarantined); the old catalog is kept as catalog.sqlite.damaged-<time>.")
+@click.option("--yes", is_flag=True,
+              help="Repair: quarantine damaged payloads, forget missing ones, remove orphans and stale temporary "
+                   "files (the default only reports).")
+def fsck(store_path: str, rebuild: bool, yes: bool) -> None:
+    """Check every payload against its size and checksum; report missing and damaged payloads, orphans,
+    lost catalog rows and stale temporary files (exit 1 while problems remain)."""
+    from avi_orch.store import fsck as store_fsck
+
+    try:
+        report = store_fsck.rebuild(store_path, yes) if rebuild else store_fsck.check(store_path, yes)
+    except StoreError as exc:
+        _fail(str(exc), 1 if isinstance(exc, DiskFull) else 2)
+    click.echo(report.text())
+    sys.exit(0 if report.clean else 1)
 
 
 if __name__ == "__main__":

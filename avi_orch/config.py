@@ -115,9 +115,10 @@ def as_table(table: Any, where: str) -> dict[str, Any]:
 def check_keys(table: Any, where: str, allowed: set[str] | list[str]) -> dict[str, Any]:
     """``table`` as a dict whose keys are all in ``allowed``; else ``ConfigError`` naming the first stranger."""
     as_table(table, where)
-    unknown = sorted(set(table) - set(allowed))
+    unknown = sorted(set(table) - set(allowed), key=str)
     if unknown:
-        raise ConfigError(f"{where}{unknown[0]}: unknown key; allowed keys here are {', '.join(sorted(allowed))}")
+        key = unknown[0] if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", unknown[0]) else repr(unknown[0])[:66]
+        raise ConfigError(f"{where}{key}: unknown key; allowed keys here are {', '.join(sorted(allowed))}")
     return table
 
 
@@ -157,3 +158,10 @@ def docs_table(cls: type, prefix: str = "") -> str:
                    str(list(f.default)) if isinstance(f.default, tuple) else repr(f.default))
         lines.append(f"| `{prefix}{f.name}` | {kind} | `{default}` | {meta['doc']} |")
     return "\n".join(lines)
+
+
+def shown(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters, for error messages (a 10,000-item list stays one short line;
+    ``repr`` also escapes newlines, so a message stays on one line)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."

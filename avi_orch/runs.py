@@ -8,7 +8,6 @@ what the user can fix (exit 2) and ``RunFailed`` for a job that kept failing (ex
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import json
 import os
 import re
@@ -16,7 +15,6 @@ import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 import pandas as pd
@@ -28,7 +26,9 @@ from avi_orch.progress import progress_printer
 from avi_orch.regions import reachable
 from avi_orch.scheduler import DaskExecutor, InlineExecutor, JobFailed, Scheduler, default_workers, process_pool
 from avi_orch.stages import STAGES
-from avi_orch.store import Store, StoreError
+from avi_orch.store import DiskFull, Store, StoreError, is_disk_full
+from avi_orch.store.locks import file_lock, store_lock
+from avi_orch.store.payloads import NO_SPACE
 from avi_orch.task import Task, TaskError, apply_overrides, parse_task, task_from_dict
 
 Echo = Callable[[str], None]
@@ -47,40 +47,23 @@ class RunFailed(RuntimeError):
 
 
 @contextmanager
-def _flock(path: Path, mode: int, busy: str) -> Iterator[Any]:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as f:
-        try:
-            fcntl.flock(f, mode | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise RunError(busy) from None
-        try:
-            yield f
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
-@contextmanager
 def run_lock(store: Store, run: str) -> Iterator[None]:
     """One coordinator per run (a second ``avi-orch run`` on the same run is refused), and no
-    ``gc`` while any run is running: runs share the store's lock, ``gc`` takes it alone."""
+    ``gc`` or ``fsck`` while any run is running: runs share the store's lock (``store.locks``)."""
     path = store.run_dir(run) / "lock"
-    with _flock(store.root / "lock", fcntl.LOCK_SH, f"'avi-orch gc' is cleaning {store.root}; run again when it "
-                "has finished"), \
-            _flock(path, fcntl.LOCK_EX, f"run {run!r} is already running in another process (lock {path}); "
-                   "wait for it or pick another --name") as f:
+    with file_lock(store.root / "lock", False, f"'avi-orch gc' or 'fsck' is working on {store.root}; run again "
+                   "when it has finished"), \
+            file_lock(path, True, f"run {run!r} is already running in another process (lock {path}); "
+                      "wait for it or pick another --name") as f:
         f.truncate(0)
         f.write(str(os.getpid()))
         f.flush()
         yield
 
 
-@contextmanager
-def gc_lock(store: Store) -> Iterator[None]:
+def gc_lock(store: Store) -> Iterator[Any]:
     """The store to itself: refused while any run (or sweep) is running in it."""
-    with _flock(store.root / "lock", fcntl.LOCK_EX, f"a run is running in {store.root}; 'avi-orch gc' could delete "
-                "what it is about to use, so wait for it to finish (or stop it) and run gc again"):
-        yield
+    return store_lock(store.root, "avi-orch gc")
 
 
 def prepare_run(store: Store, task: Task, run: str, force: bool = False, options_from: str | None = None) -> float:
@@ -158,6 +141,18 @@ def execute_run(req: RunRequest, echo: Echo) -> tuple[str, pd.DataFrame]:
                               job_timeout=req.job_timeout, checkpoint_every=req.checkpoint_every,
                               checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts)
         graph = AAVI(task, store, scheduler, echo)
+
+        def disk_full(detail: str) -> DiskFull:
+            """A full disk interrupts the run (it is not the job's fault): free what the killed workers left
+            half-written, so there is room to record that, and say how to go on."""
+            try:
+                scheduler.state_file.with_suffix(".tmp").unlink(missing_ok=True)  # its half-written state
+                store.clean_tmp()
+                store.set_status(run, "interrupted")
+            except (StoreError, OSError):
+                pass  # too full even for that: a run marked running whose lock nobody holds reads as interrupted
+            return DiskFull(detail, f"free space, then 'avi-orch resume {run} --store {store.root}'")
+
         try:
             if req.options_from and task.algorithm == "r-avi":
                 assert policies is not None
@@ -170,10 +165,17 @@ def execute_run(req: RunRequest, echo: Echo) -> tuple[str, pd.DataFrame]:
             raise
         except JobFailed as exc:
             scheduler.close(cancel=True)
+            if NO_SPACE in exc.error or "database or disk is full" in exc.error:  # a worker's write
+                job = " ".join(filter(None, [exc.spec.kind, exc.spec.edge]))
+                raise disk_full(f"job {job} round {exc.spec.round}: {NO_SPACE}") from None
             store.set_status(run, "failed")
             raise RunFailed(str(exc), exc.error) from None
-        except BaseException:
+        except BaseException as exc:
             scheduler.close(cancel=True)
+            if is_disk_full(exc):  # the coordinator's own write: catalog, job log, state file
+                where = getattr(exc, "filename", None) or f"in {store.root}"
+                detail = exc.detail if isinstance(exc, DiskFull) else f"writing {where}: {NO_SPACE}"
+                raise disk_full(detail) from None
             store.set_status(run, "interrupted")
             raise
         scheduler.close()
@@ -329,9 +331,13 @@ def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, ech
                 store.set_status(run, "done")
                 status[run] = "done"
         except Exception as exc:  # reported per run; the other runs go on
-            store.set_status(run, "failed")
-            status[run] = f"failed: {exc}"
-            echo(f"[{run}] failed: {exc}")
+            state = "interrupted" if is_disk_full(exc) or NO_SPACE in str(exc) else "failed"
+            try:
+                store.set_status(run, state)
+            except StoreError:  # the disk is too full even for that: status reads an unlocked run as interrupted
+                pass
+            status[run] = f"{state}: {exc}"
+            echo(f"[{run}] {state}: {exc}")
         finally:
             store.close()
 

@@ -27,6 +27,7 @@ from typing import Any
 from avi_orch.keys import companion_identity
 from avi_orch.stages import STAGES, JobResult, JobSpec, execute
 from avi_orch.store import PRUNED, ArtifactRef, Store, StoreError
+from avi_orch.store.payloads import NO_SPACE
 
 log = logging.getLogger("avi_orch")
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
@@ -247,8 +248,12 @@ class Scheduler:
         state = [{"key": sp.key, "kind": sp.kind, "edge": sp.edge, "round": sp.round, "attempt": sp.attempt,
                   "since": started.get(sp.key)} for sp in futures.values()]
         tmp = self.state_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(state))
-        os.replace(tmp, self.state_file)
+        try:
+            tmp.write_text(json.dumps(state))
+            os.replace(tmp, self.state_file)
+        except OSError:  # a full disk: the file only shows what runs, so drop it rather than leave half of it
+            tmp.unlink(missing_ok=True)
+            raise
 
     def run_batch(self, specs: Sequence[JobSpec]) -> list[Outcome]:
         """Run independent jobs; returns their outcomes in input order (cached ones included)."""
@@ -339,8 +344,8 @@ class Scheduler:
             self.on_event(what, outcome, done, total)
 
     def _retry(self, spec: JobSpec, error: str, futures: dict[Future, JobSpec]) -> None:
-        if spec.attempt >= self.max_attempts:
-            raise JobFailed(spec, error)
+        if spec.attempt >= self.max_attempts or NO_SPACE in error or "database or disk is full" in error:
+            raise JobFailed(spec, error)  # a full disk fails every attempt: no retries
         spec.attempt += 1
         self._submit(spec, futures)
 

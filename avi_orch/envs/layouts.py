@@ -7,16 +7,28 @@ uses under ``[env.layout]``, so a user can write a new one without code.
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass, field
 from typing import Any
+
+from avi_orch.config import ConfigError, check_number, shown
 
 Room = tuple[int, int]
 Door = tuple[Room, Room]
 Box = tuple[tuple[float, float], tuple[float, float]]
 
 
-class LayoutError(ValueError):
-    """A layout description is invalid."""
+class LayoutError(ConfigError):
+    """A layout description is invalid (a ``ConfigError``: one line that names the field)."""
+
+
+# Caps so that no layout makes a parse or a rollout hang: a 64×64 grid already has 8,064 doors
+# (doorway regions); obstacles are tested against every state of every step.
+MAX_GRID_SIDE = 64
+MAX_OBSTACLES = 256
+MAX_LENGTH = 1e6  # room_size and wall: beyond this, positions lose the precision the move test needs
+MAX_COORDINATE = 1e15  # room indices and obstacle corners; also keeps huge ints (> 2**63) out
 
 
 @dataclass(frozen=True)
@@ -66,62 +78,160 @@ class Layout:
 
     @classmethod
     def from_dict(cls, spec: dict[str, Any]) -> Layout:
+        """A layout from its ``[env.layout]`` table: every field's type and shape checked here, the rules
+        that join fields in ``validate``; each problem is one ``LayoutError`` line naming the field."""
+        if not isinstance(spec, dict):
+            raise LayoutError(f"env.layout: a built-in layout name or an [env.layout] table (got {shown(spec)})")
         known = {"rows", "cols", "doors", "room_size", "wall", "door_span", "obstacles",
                  "final_room", "name", "base"}
-        unknown = set(spec) - known
+        unknown = sorted(set(spec) - known)
         if unknown:
-            raise LayoutError(f"env.layout: unknown key {sorted(unknown)[0]!r}; known keys are {sorted(known)}")
+            key = unknown[0] if re.fullmatch(r"[\w-]+", unknown[0]) else shown(unknown[0])  # one line
+            raise LayoutError(f"env.layout.{key}: unknown key; allowed keys here are {', '.join(sorted(known))}")
         if "base" in spec:  # start from a built-in layout and override some fields
-            base = builtin_layout(spec["base"]).to_dict()
-            base.update({k: v for k, v in spec.items() if k != "base"})
-            spec = base
-        try:
-            rows, cols = int(spec["rows"]), int(spec["cols"])
-            doors = tuple((tuple(map(int, r1)), tuple(map(int, r2))) for r1, r2 in spec["doors"])
-        except KeyError as exc:
-            raise LayoutError(f"env.layout.{exc.args[0]}: missing; give the grid size and the door list") from None
-        except (TypeError, ValueError):
-            raise LayoutError("env.layout.doors: each door must be [[row, col], [row, col]]") from None
-        obstacles = tuple(
-            (tuple(map(float, lo)), tuple(map(float, hi))) for lo, hi in spec.get("obstacles", []) or []
-        )
-        final = spec.get("final_room")
+            base = spec["base"]
+            if not isinstance(base, str) or base not in BUILTIN_LAYOUTS:
+                raise LayoutError(f"env.layout.base: the name of a built-in layout, one of "
+                                  f"{', '.join(sorted(BUILTIN_LAYOUTS))} (got {shown(base)})")
+            merged = builtin_layout(base).to_dict()
+            merged.update({k: v for k, v in spec.items() if k != "base"})
+            spec = merged
+        for key in ("rows", "cols", "doors"):
+            if key not in spec:
+                raise LayoutError(f"env.layout.{key}: missing; give rows, cols and doors, "
+                                  "or start from a built-in layout with base = \"nine-rooms\"")
+        rows = _whole(spec["rows"], "env.layout.rows", 1, MAX_GRID_SIDE)
+        cols = _whole(spec["cols"], "env.layout.cols", 1, MAX_GRID_SIDE)
+        final = spec.get("final_room")  # None: to_dict's "no final room"
+        name = spec.get("name", "custom")
+        if name is None:
+            name = "custom"
+        if not isinstance(name, str) or not name.isprintable() or len(name) > 128:
+            raise LayoutError(f"env.layout.name: a label of at most 128 printable characters (got {shown(name)})")
         layout = cls(
             rows=rows,
             cols=cols,
-            doors=doors,  # type: ignore[arg-type]
-            room_size=float(spec.get("room_size", 8.0)),
-            wall=float(spec.get("wall", 2.0)),
-            door_span=tuple(map(float, spec.get("door_span", (3.0, 5.0)))),  # type: ignore[arg-type]
-            obstacles=obstacles,  # type: ignore[arg-type]
-            final_room=tuple(final) if final else None,  # type: ignore[arg-type]
-            name=str(spec.get("name", "custom")),
+            doors=_doors(spec["doors"], rows, cols),
+            room_size=_length(spec.get("room_size", 8.0), "env.layout.room_size"),
+            wall=_length(spec.get("wall", 2.0), "env.layout.wall"),
+            door_span=_door_span(spec.get("door_span", (3.0, 5.0))),
+            obstacles=_obstacles(spec.get("obstacles", [])),
+            final_room=None if final is None else _room(final, "env.layout.final_room"),
+            name=name,
         )
         layout.validate()
         return layout
 
     def validate(self) -> None:
-        if self.rows < 1 or self.cols < 1:
-            raise LayoutError("env.layout.rows/cols: must be at least 1")
+        """The rules that join fields (also for a ``Layout`` built in code): rooms inside the grid,
+        doors between neighbours and listed once, the door opening inside a room's side."""
+        if not (1 <= self.rows <= MAX_GRID_SIDE and 1 <= self.cols <= MAX_GRID_SIDE):
+            raise LayoutError(f"env.layout.rows/cols: each must be from 1 to {MAX_GRID_SIDE} "
+                              f"(got {self.rows}×{self.cols})")
         if not self.doors:
             raise LayoutError("env.layout.doors: at least one door (the start and goal doors) is needed")
+        for key, value in (("room_size", self.room_size), ("wall", self.wall)):
+            if not (math.isfinite(value) and 0 < value <= MAX_LENGTH):
+                raise LayoutError(f"env.layout.{key}: must be > 0 and <= {MAX_LENGTH:g} (got {value!r})")
         lo, hi = self.door_span
-        if not (0 <= lo < hi <= self.room_size):
-            raise LayoutError("env.layout.door_span: need 0 <= lo < hi <= room_size")
+        if not (0 <= lo < hi <= self.room_size):  # False for NaN too
+            raise LayoutError(f"env.layout.door_span: two numbers [lo, hi] with 0 <= lo < hi <= room_size "
+                              f"({self.room_size:g}) (got {[lo, hi]})")
         seen: set[frozenset[Room]] = set()
-        for r1, r2 in self.doors:
-            for a, b in (r1, r2):
-                if not (0 <= a < self.rows and 0 <= b < self.cols):
-                    raise LayoutError(f"env.layout.doors: room {(a, b)} is outside the {self.rows}×{self.cols} grid")
+        for i, (r1, r2) in enumerate(self.doors):
+            where = f"env.layout.doors[{i}]"
+            for room in (r1, r2):
+                if not self.inside(room):
+                    raise LayoutError(f"{where}: room {room} is outside the {self.rows}×{self.cols} grid")
             if abs(r1[0] - r2[0]) + abs(r1[1] - r2[1]) != 1:
-                raise LayoutError(f"env.layout.doors: rooms {r1} and {r2} are not adjacent")
+                raise LayoutError(f"{where}: rooms {r1} and {r2} are not adjacent; a door joins two "
+                                  "neighbouring rooms")
             pair = frozenset((r1, r2))
             if pair in seen:
-                raise LayoutError(f"env.layout.doors: door {r1}-{r2} is listed twice")
+                raise LayoutError(f"{where}: door {r1}-{r2} is listed twice")
             seen.add(pair)
-        for lo_, hi_ in self.obstacles:
+        for i, (lo_, hi_) in enumerate(self.obstacles):
             if any(h < low for low, h in zip(lo_, hi_, strict=True)):
-                raise LayoutError("env.layout.obstacles: each box is [[low0, low1], [high0, high1]] with low <= high")
+                raise LayoutError(f"env.layout.obstacles[{i}]: low must be <= high on both axes "
+                                  f"(got {[list(lo_), list(hi_)]})")
+        if self.final_room is not None and not self.inside(self.final_room):
+            raise LayoutError(f"env.layout.final_room: room {self.final_room} is outside the "
+                              f"{self.rows}×{self.cols} grid")
+
+    def inside(self, room: Room) -> bool:
+        return 0 <= room[0] < self.rows and 0 <= room[1] < self.cols
+
+
+def _fail(where: str, message: str) -> LayoutError:
+    return LayoutError(f"{where}: {message}")
+
+
+def _whole(value: Any, where: str, lo: int, hi: int) -> int:
+    """A whole number in [lo, hi] (not a bool, not 3.0: the file should say what it means)."""
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise _fail(where, f"must be a whole number from {lo} to {hi} (got {shown(value)})")
+    return value
+
+
+def _length(value: Any, where: str) -> float:
+    try:
+        return float(check_number(value, where, {"gt": 0, "le": MAX_LENGTH}, whole=False))
+    except ConfigError as exc:
+        raise LayoutError(str(exc)) from None
+
+
+def _is_number(value: Any) -> bool:
+    return (not isinstance(value, bool) and isinstance(value, (int, float))
+            and math.isfinite(value) and abs(value) <= MAX_COORDINATE)
+
+
+def _room(value: Any, where: str) -> Room:
+    if not (isinstance(value, list | tuple) and len(value) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and abs(v) <= MAX_COORDINATE for v in value)):
+        raise _fail(where, f"a room [row, col] of two whole numbers (got {shown(value)})")
+    return (value[0], value[1])
+
+
+def _doors(value: Any, rows: int, cols: int) -> tuple[Door, ...]:
+    if not isinstance(value, list | tuple) or not value:
+        raise _fail("env.layout.doors", f"a non-empty list of doors [[row, col], [row, col]] (got {shown(value)})")
+    most = rows * (cols - 1) + cols * (rows - 1)  # pairs of neighbouring rooms
+    if len(value) > most:
+        raise _fail("env.layout.doors", f"{len(value)} doors, but a {rows}×{cols} grid has only {most} pairs "
+                                        "of neighbouring rooms")
+    doors = []
+    for i, door in enumerate(value):
+        where = f"env.layout.doors[{i}]"
+        if not isinstance(door, list | tuple) or len(door) != 2:
+            raise _fail(where, f"each door is [[row, col], [row, col]] (got {shown(door)})")
+        try:
+            doors.append((_room(door[0], where), _room(door[1], where)))
+        except LayoutError:
+            raise _fail(where, f"each door is [[row, col], [row, col]] of whole numbers (got {shown(door)})") from None
+    return tuple(doors)
+
+
+def _door_span(value: Any) -> tuple[float, float]:
+    if not (isinstance(value, list | tuple) and len(value) == 2 and all(_is_number(v) for v in value)):
+        raise _fail("env.layout.door_span", f"two numbers [lo, hi] with 0 <= lo < hi <= room_size "
+                                            f"(got {shown(value)})")
+    return (float(value[0]), float(value[1]))
+
+
+def _obstacles(value: Any) -> tuple[Box, ...]:
+    if not isinstance(value, list | tuple):
+        raise _fail("env.layout.obstacles", f"a list of boxes [[low0, low1], [high0, high1]] (got {shown(value)})")
+    if len(value) > MAX_OBSTACLES:
+        raise _fail("env.layout.obstacles", f"at most {MAX_OBSTACLES} boxes (got {len(value)})")
+    boxes = []
+    for i, box in enumerate(value):
+        if not (isinstance(box, list | tuple) and len(box) == 2
+                and all(isinstance(c, list | tuple) and len(c) == 2 and all(_is_number(v) for v in c) for c in box)):
+            raise _fail(f"env.layout.obstacles[{i}]", f"a box [[low0, low1], [high0, high1]] of finite numbers "
+                                                      f"(got {shown(box)})")
+        (l0, l1), (h0, h1) = box
+        boxes.append(((float(l0), float(l1)), (float(h0), float(h1))))
+    return tuple(boxes)
 
 
 def _grid_doors(n: int, skip: set[frozenset[Room]], last: Door) -> list[list[list[int]]]:
@@ -162,9 +272,7 @@ BUILTIN_LAYOUTS: dict[str, dict[str, Any]] = {
 
 
 def builtin_layout(name: str) -> Layout:
-    try:
-        spec = BUILTIN_LAYOUTS[name]
-    except KeyError:
-        raise LayoutError(f"env.layout: unknown built-in layout {name!r}; choose one of {sorted(BUILTIN_LAYOUTS)} "
-                          "or give an inline [env.layout] table") from None
-    return Layout.from_dict(spec)
+    if not isinstance(name, str) or name not in BUILTIN_LAYOUTS:
+        raise LayoutError(f"env.layout: unknown built-in layout {shown(name)}; choose one of "
+                          f"{sorted(BUILTIN_LAYOUTS)} or give an inline [env.layout] table")
+    return Layout.from_dict(BUILTIN_LAYOUTS[name])

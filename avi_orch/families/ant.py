@@ -14,10 +14,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from avi_orch.config import ConfigError, build, check_keys, setting
+from avi_orch.config import ConfigError, build, check_keys, setting, shown
 from avi_orch.envs.ant import ANT_EDGES, MAZES, AntBatch, ant_regions, sample_start
 from avi_orch.families.base import Actor, EdgeMDP, EnvSection, Family, OptionRollouts, Problem, TaskRollouts
-from avi_orch.families.rooms import explicit_edges
+from avi_orch.families.rooms import MAX_HORIZON, explicit_edges
 from avi_orch.regions import NONE
 
 if TYPE_CHECKING:
@@ -30,8 +30,11 @@ ACTION_BOUND = 30.0
 class AntEnvConfig:
     kind: str = setting("ant", "`\"ant\"`.")
     maze: str = setting("AntMaze", "The maze (§6.2-6.4).", choices=tuple(MAZES))
-    horizon: int = setting(500, "Final-task step limit: at most `horizon + 1` steps from region 0's sampler.", gt=0)
-    option_horizon: int = setting(100, "Option step limit when training and estimating (`+ 1` steps).", gt=0)
+    # le: a rollout is one uninterruptible loop of horizon + 1 MuJoCo steps
+    horizon: int = setting(500, "Final-task step limit: at most `horizon + 1` steps from region 0's sampler.", gt=0,
+                           le=MAX_HORIZON)
+    option_horizon: int = setting(100, "Option step limit when training and estimating (`+ 1` steps).", gt=0,
+                                  le=MAX_HORIZON)
     gamma: float = setting(0.99, "The ADP's discount (TD3's own is `learner.gamma`).", gt=0, lt=1)
 
 
@@ -153,8 +156,8 @@ class AntFamily(Family):
         env = build(AntEnvConfig, raw.get("env", {}), "env.")
         region_spec = check_keys(raw.get("regions", {}), "regions.", {"kind"})
         if region_spec.get("kind", "maze") != "maze":
-            raise ConfigError("regions.kind: the ant mazes use their own regions (facts §6.2-6.4); "
-                              "write kind = \"maze\"")
+            raise ConfigError(f"regions.kind: the ant mazes use their own regions (facts §6.2-6.4); "
+                              f"write kind = \"maze\" (got {shown(region_spec['kind'])})")
         regions = ant_regions(env.maze)
         edge_spec = check_keys(raw.get("edges", {}), "edges.", {"kind", "list"})
         kind = edge_spec.get("kind", "maze")
@@ -164,7 +167,8 @@ class AntFamily(Family):
         elif kind == "explicit":
             edges = explicit_edges(edge_spec, regions)
         else:
-            raise ConfigError(f"edges.kind: unknown kind {kind!r} for an ant maze; choose \"maze\" or \"explicit\"")
+            raise ConfigError(f"edges.kind: unknown kind {shown(kind)} for an ant maze; "
+                              "choose \"maze\" or \"explicit\"")
         return EnvSection(env, regions, edges, env.horizon, env.option_horizon, float(env.gamma))
 
     def problem_spec(self, task: Task) -> dict[str, Any]:

@@ -14,11 +14,18 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from avi_orch.config import ConfigError, build, check_keys, check_number, setting
+from avi_orch.config import ConfigError, build, check_keys, check_number, setting, shown
 from avi_orch.envs.layouts import Layout, LayoutError, builtin_layout
 from avi_orch.envs.rooms import ACTION_HIGH, RoomsGeometry
 from avi_orch.families.base import Actor, EdgeMDP, EnvSection, Family, OptionRollouts, Problem, TaskRollouts
-from avi_orch.families.rooms_regions import doorway_edges, doorway_regions, random_regions, room_edges, room_regions
+from avi_orch.families.rooms_regions import (
+    doorway_edges,
+    doorway_regions,
+    random_regions,
+    regions_without_free_state,
+    room_edges,
+    room_regions,
+)
 from avi_orch.regions import NONE, Edges, RegionError, RegionSet, nearest_edges
 
 if TYPE_CHECKING:
@@ -26,6 +33,11 @@ if TYPE_CHECKING:
 
 REGION_KINDS = ("doorways", "room-centers", "full-rooms", "random", "explicit")
 EDGE_KINDS = ("derived", "k-nearest", "explicit")
+# Caps so that no task hangs: a rollout runs up to horizon + 1 steps in one uninterruptible numpy loop,
+# and the region checks compare every pair of regions.
+MAX_HORIZON = 100_000
+MAX_RANDOM_REGIONS = 1000
+MAX_EXPLICIT_REGIONS = 1000
 
 
 @dataclass(frozen=True)
@@ -33,16 +45,17 @@ class RoomsEnvConfig:
     """``[env]`` of a rooms task (``layout`` is parsed on its own: a name or a table)."""
 
     kind: str = setting("rooms", "`\"rooms\"` (§1), or `\"ant\"` for the MuJoCo ant mazes.")
-    horizon: int = setting(250, "Final-task step limit: an episode lasts at most `horizon + 1` steps (Q6).", gt=0)
+    horizon: int = setting(250, "Final-task step limit: an episode lasts at most `horizon + 1` steps (Q6).", gt=0,
+                           le=MAX_HORIZON)
     option_horizon: int = setting(20, "Option step limit when training, estimating and walking the plan "
-                                      "(`option_horizon + 1` steps, Q6).", gt=0)
+                                      "(`option_horizon + 1` steps, Q6).", gt=0, le=MAX_HORIZON)
     gamma: float = setting(0.99, "Discount of the ADP, the evaluation return and the ARS objective's bonus.",
                            gt=0, lt=1)
 
 
 @dataclass(frozen=True)
 class RandomRegionsConfig:
-    n: int = setting(20, "Number of random squares.", gt=0)
+    n: int = setting(20, "Number of random squares.", gt=0, le=MAX_RANDOM_REGIONS)
     size: float = setting(0.0, "Side of each square (0: the layout's wall thickness).", ge=0)
     seed: int = setting(0, "Seed of the region layout itself (independent of the task seed).", ge=0)
     free_space: bool = setting(True, "Redraw a square unless it lies entirely in free space.")
@@ -168,19 +181,17 @@ class RoomsFamily(Family):
         numbers = build(RoomsEnvConfig, env, "env.")
         region_spec = check_keys(raw.get("regions", {}), "regions.", {"kind", "initial", "goal", "centre_side",
                                                                       "n", "size", "seed", "free_space", "list"})
-        try:
-            regions = _regions(region_spec, layout)
-        except RegionError as exc:
-            field_ = "regions.initial/goal" if "no region named" in str(exc) else "regions"
-            raise ConfigError(f"{field_}: {exc}") from None
+        regions = _regions(region_spec, layout)
+        region_kind = region_spec.get("kind", "doorways")
         if regions.initial == regions.goal:
             raise ConfigError("regions.goal: the goal region must differ from the initial region")
-        overlap = regions.interiors_overlap()
+        overlap = _first_overlap(regions)
         if overlap:
             raise ConfigError(f"regions: {overlap[0]} and {overlap[1]} overlap; regions may touch but not overlap")
+        _check_free_state(region_kind, layout, regions, region_spec.get("free_space", True))
         try:
             edges = _edges(check_keys(raw.get("edges", {}), "edges.", {"kind", "k", "list"}),
-                           region_spec.get("kind", "doorways"), layout, regions)
+                           region_kind, layout, regions)
         except RegionError as exc:
             raise ConfigError(f"edges: {exc}") from None
         return EnvSection(layout, regions, edges, numbers.horizon, numbers.option_horizon, float(numbers.gamma))
@@ -210,55 +221,119 @@ def _layout(value: Any) -> Layout:
             return Layout.from_dict(value)
     except LayoutError as exc:
         raise ConfigError(str(exc)) from None
-    raise ConfigError(f"env.layout: a built-in layout name or an [env.layout] table (got {value!r})")
+    raise ConfigError(f"env.layout: a built-in layout name or an [env.layout] table (got {shown(value)})")
 
 
 def _regions(spec: dict[str, Any], layout: Layout) -> RegionSet:
     kind = spec.get("kind", "doorways")
     common = {"kind", "initial", "goal", "centre_side"}
-    if kind in ("doorways", "room-centers", "full-rooms"):
-        check_keys(spec, "regions.", common)
-        rs = doorway_regions(layout) if kind == "doorways" else room_regions(layout, kind)
-    elif kind == "random":
-        check_keys(spec, "regions.", common | {"n", "size", "seed", "free_space"})
-        extra = {k: spec[k] for k in ("n", "size", "seed", "free_space") if k in spec}
-        cfg = build(RandomRegionsConfig, extra, "regions.")
-        rs = random_regions(layout, cfg.n, float(cfg.size or layout.wall), cfg.seed, cfg.free_space)
-    elif kind == "explicit":
-        check_keys(spec, "regions.", common | {"list"})
-        rs = RegionSet.from_list(_explicit_regions(spec.get("list")))
-    else:
-        raise ConfigError(f"regions.kind: unknown kind {kind!r}; choose one of {', '.join(REGION_KINDS)}")
+    if not isinstance(kind, str) or kind not in REGION_KINDS:
+        raise ConfigError(f"regions.kind: unknown kind {shown(kind)}; choose one of {', '.join(REGION_KINDS)}")
+    try:
+        if kind in ("doorways", "room-centers", "full-rooms"):
+            check_keys(spec, "regions.", common)
+            rs = doorway_regions(layout) if kind == "doorways" else room_regions(layout, kind)
+        elif kind == "random":
+            check_keys(spec, "regions.", common | {"n", "size", "seed", "free_space"})
+            extra = {k: spec[k] for k in ("n", "size", "seed", "free_space") if k in spec}
+            cfg = build(RandomRegionsConfig, extra, "regions.")
+            size = float(cfg.size or layout.wall)
+            _check_square_size(size, cfg.free_space, layout)
+            rs = random_regions(layout, cfg.n, size, cfg.seed, cfg.free_space)
+        else:
+            check_keys(spec, "regions.", common | {"list"})
+            rs = RegionSet.from_list(_explicit_regions(spec.get("list")))
+    except RegionError as exc:  # e.g. a start and goal door with one name (a one-door layout)
+        text = str(exc)
+        raise ConfigError(text if text.startswith("regions") else f"regions: {text}") from None
+    index = {}
     for key in ("initial", "goal"):
-        if key in spec and not isinstance(spec[key], str):
-            raise ConfigError(f"regions.{key}: a region name, e.g. \"{rs.names[0]}\" (got {spec[key]!r})")
-    initial = rs.index(spec["initial"]) if "initial" in spec else 0
-    goal = rs.index(spec["goal"]) if "goal" in spec else len(rs) - 1
+        if key not in spec:
+            continue
+        name = spec[key]
+        if not isinstance(name, str):
+            raise ConfigError(f"regions.{key}: a region name, e.g. \"{rs.names[0]}\" (got {shown(name)})")
+        if name not in rs.names:
+            shown_names = rs.names if len(rs.names) <= 12 else [*rs.names[:12], "..."]
+            raise ConfigError(f"regions.{key}: no region named {shown(name)}; regions are {shown_names}")
+        index[key] = rs.names.index(name)
     side = check_number(spec.get("centre_side", 1.0), "regions.centre_side", {"gt": 0}, whole=False)
-    return RegionSet(rs.regions, initial=initial, goal=goal, centre_side=float(side))
+    return RegionSet(rs.regions, initial=index.get("initial", 0), goal=index.get("goal", len(rs) - 1),
+                     centre_side=float(side))
+
+
+def _check_square_size(size: float, free_space: bool, layout: Layout) -> None:
+    """A random square must fit: in free space it lies in one room or door, so at most a room wide."""
+    if free_space and size > layout.room_size:
+        raise ConfigError(f"regions.size: a square of side {size:g} cannot lie in free space (rooms are "
+                          f"{layout.room_size:g} wide); use a smaller size or free_space = false")
+    if size > min(layout.extent):
+        raise ConfigError(f"regions.size: a square of side {size:g} does not fit in the "
+                          f"{layout.extent[0]:g}×{layout.extent[1]:g} layout; use a smaller size")
+
+
+def _first_overlap(regions: RegionSet) -> tuple[str, str] | None:
+    """The first pair (in list order) whose interiors intersect, as ``RegionSet.interiors_overlap``, with one
+    vectorised test per region instead of one per pair (a 64×64 grid has 8,064 doorway regions)."""
+    low, high = regions.low, regions.high
+    for i in range(len(regions) - 1):
+        hit = np.all(np.maximum(low[i], low[i + 1:]) < np.minimum(high[i], high[i + 1:]), axis=1)
+        if hit.any():
+            return regions.names[i], regions.names[i + 1 + int(hit.argmax())]
+    return None
+
+
+def _check_free_state(kind: str, layout: Layout, regions: RegionSet, free_space: Any) -> None:
+    """Every region must hold free states: one the agent cannot enter makes a run that trains for all its
+    rounds and reports success 0."""
+    empty = regions_without_free_state(layout, regions)
+    if not empty:
+        return
+    i = empty[0]
+    name = regions.names[i]
+    why = "it lies in a wall, outside the layout or under an obstacle"
+    if kind == "explicit":
+        raise ConfigError(f"regions.list[{i}]: region {name!r} contains no free state ({why}); "
+                          "move it or the obstacle")
+    if kind == "random" and free_space is False:
+        raise ConfigError(f"regions: {name} contains no free state ({why}); set regions.free_space = true "
+                          "or change regions.seed")
+    raise ConfigError(f"regions: {name} contains no free state ({why}); move the obstacle or choose "
+                      "other regions")
 
 
 def _explicit_regions(items: Any) -> list[dict[str, Any]]:
-    if not isinstance(items, list) or not items:
+    if not isinstance(items, list) or len(items) < 2:
         raise ConfigError("regions.list: give at least two [[regions.list]] entries with name, low and high")
+    if len(items) > MAX_EXPLICIT_REGIONS:
+        raise ConfigError(f"regions.list: at most {MAX_EXPLICIT_REGIONS} regions (got {len(items)})")
+    seen: set[str] = set()
     for i, item in enumerate(items):
         where = f"regions.list[{i}]"
         check_keys(item, f"{where}.", {"name", "low", "high", "dims"})
         for k in ("name", "low", "high"):
             if k not in item:
                 raise ConfigError(f"{where}.{k}: missing")
-        if not isinstance(item["name"], str) or not item["name"]:
-            raise ConfigError(f"{where}.name: a non-empty string")
+        name = item["name"]
+        # names appear in messages, tables and plots: printable, one line, not too long
+        if not isinstance(name, str) or not name or not name.isprintable() or len(name) > 128:
+            raise ConfigError(f"{where}.name: a non-empty string of at most 128 printable characters "
+                              f"(got {shown(name)})")
+        if name in seen:
+            raise ConfigError(f"{where}.name: {name!r} is used twice; region names must be unique")
+        seen.add(name)
         dims = item.get("dims", [0, 1])
-        if dims != [0, 1]:
-            raise ConfigError(f"{where}.dims: rooms regions are boxes over the position, dims = [0, 1]")
+        # exact ints: [0, 1.0] or [false, true] compare equal to [0, 1] but would index the state wrongly
+        if not (isinstance(dims, list) and [type(d) for d in dims] == [int, int] and dims == [0, 1]):
+            raise ConfigError(f"{where}.dims: rooms regions are boxes over the position, dims = [0, 1] "
+                              f"(got {shown(dims)})")
         for k in ("low", "high"):
             if not isinstance(item[k], list) or len(item[k]) != 2:
-                raise ConfigError(f"{where}.{k}: two numbers [s0, s1] (got {item[k]!r})")
+                raise ConfigError(f"{where}.{k}: two numbers [s0, s1] (got {shown(item[k])})")
             for j, v in enumerate(item[k]):
-                check_number(v, f"{where}.{k}[{j}]", {}, whole=False)
+                check_number(v, f"{where}.{k}[{j}]", {"ge": -1e15, "le": 1e15}, whole=False)
         if any(h < lo for lo, h in zip(item["low"], item["high"], strict=True)):
-            raise ConfigError(f"{where} ({item['name']}): high must be >= low on every dimension")
+            raise ConfigError(f"{where} ({name}): high must be >= low on every dimension")
     return items
 
 
@@ -274,11 +349,12 @@ def _edges(spec: dict[str, Any], region_kind: str, layout: Layout, regions: Regi
                           "use 'k-nearest' or 'explicit'")
     if kind == "k-nearest":
         check_keys(spec, "edges.", {"kind", "k"})
-        k = check_number(spec.get("k", 7), "edges.k", {"gt": 0}, whole=True)
+        # a k above the number of regions links every pair (so the default 7 suits small tasks too)
+        k = check_number(spec.get("k", 7), "edges.k", {"gt": 0, "le": 1000}, whole=True)
         return nearest_edges(regions, int(k))
     if kind == "explicit":
         return explicit_edges(spec, regions)
-    raise ConfigError(f"edges.kind: unknown kind {kind!r}; choose one of {', '.join(EDGE_KINDS)}")
+    raise ConfigError(f"edges.kind: unknown kind {shown(kind)}; choose one of {', '.join(EDGE_KINDS)}")
 
 
 def explicit_edges(spec: dict[str, Any], regions: RegionSet) -> Edges:
@@ -286,15 +362,17 @@ def explicit_edges(spec: dict[str, Any], regions: RegionSet) -> Edges:
     check_keys(spec, "edges.", {"kind", "list"})
     pairs = spec.get("list", [])
     if not isinstance(pairs, list):
-        raise ConfigError(f"edges.list: a list of [\"from-region\", \"to-region\"] pairs (got {pairs!r})")
+        raise ConfigError(f"edges.list: a list of [\"from-region\", \"to-region\"] pairs (got {shown(pairs)})")
+    index = {name: q for q, name in enumerate(regions.names)}  # a dict: the list may hold a million pairs
     edges: Edges = [[] for _ in regions.regions]
     for i, pair in enumerate(pairs):
         if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(n, str) for n in pair)):
-            raise ConfigError(f"edges.list[{i}]: each edge is [\"from-region\", \"to-region\"]")
+            raise ConfigError(f"edges.list[{i}]: each edge is [\"from-region\", \"to-region\"] (got {shown(pair)})")
         for name in pair:
-            if name not in regions.names:
-                raise ConfigError(f"edges.list[{i}]: region {name!r} does not exist; regions are {regions.names}")
-        q, t = regions.index(pair[0]), regions.index(pair[1])
+            if name not in index:
+                names = regions.names if len(regions.names) <= 12 else [*regions.names[:12], "..."]
+                raise ConfigError(f"edges.list[{i}]: region {shown(name)} does not exist; regions are {names}")
+        q, t = index[pair[0]], index[pair[1]]
         if q == t:
             raise ConfigError(f"edges.list[{i}]: an edge must join two different regions")
         if t in edges[q]:

@@ -3,10 +3,15 @@ random squares in free space, and the graphs derived from the room graph."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from avi_orch.envs.layouts import Layout
 from avi_orch.regions import Edges, Region, RegionError, RegionSet
+
+if TYPE_CHECKING:
+    from avi_orch.envs.rooms import RoomsGeometry
 
 
 def door_name(door: tuple[tuple[int, int], tuple[int, int]]) -> str:
@@ -49,7 +54,8 @@ def random_regions(layout: Layout, n: int, size: float, seed: int, free_space: b
     """Start door + ``n`` random squares + goal door (facts §2.3), with the Q8 quirks fixed.
 
     The square's centre (not its corner) is uniform over the grid, and with
-    ``free_space`` a square is redrawn unless it lies entirely in free space.
+    ``free_space`` a square is redrawn unless it lies entirely in free space
+    (inside the rooms and doors, clear of every obstacle).
     Squares may not touch the doors or each other.
     """
     from avi_orch.envs.rooms import RoomsGeometry
@@ -58,8 +64,12 @@ def random_regions(layout: Layout, n: int, size: float, seed: int, free_space: b
     rng = np.random.default_rng(seed)
     start = _box(layout.door_rectangle(layout.doors[0]))
     goal = _box(layout.door_rectangle(layout.doors[-1]))
-    boxes: list[tuple[np.ndarray, np.ndarray]] = [(np.array(start[0]), np.array(start[1])),
-                                                  (np.array(goal[0]), np.array(goal[1]))]
+    # every placed box as rows of two arrays: one vectorised touch test per draw, not a Python loop
+    # over the boxes (n may be 1,000 and a draw is retried up to 100,000 times)
+    lows = np.empty((n + 2, 2))
+    highs = np.empty((n + 2, 2))
+    lows[:2], highs[:2] = (start[0], goal[0]), (start[1], goal[1])
+    placed = 2
     extent = np.array(layout.extent)
     grid = np.stack(np.meshgrid(np.linspace(0, size, 9), np.linspace(0, size, 9)), -1).reshape(-1, 2)
     squares: list[Region] = []
@@ -68,17 +78,44 @@ def random_regions(layout: Layout, n: int, size: float, seed: int, free_space: b
             break
         centre = rng.uniform(size / 2, extent - size / 2)
         low, high = centre - size / 2, centre + size / 2
-        if any(np.all(np.maximum(low, bl) <= np.minimum(high, bh)) for bl, bh in boxes):
+        if np.all(np.maximum(low, lows[:placed]) <= np.minimum(high, highs[:placed]), axis=1).any():
             continue
-        if free_space and not geometry.legal(low + grid).all():
+        if free_space and not _free(geometry, low + grid).all():
             continue
-        boxes.append((low, high))
+        lows[placed], highs[placed] = low, high
+        placed += 1
         squares.append(Region(f"random{len(squares) + 1}", tuple(low.tolist()), tuple(high.tolist())))
     else:
-        raise RegionError(f"regions.n: could not place {n} random squares of size {size}; use fewer or smaller")
+        raise RegionError(f"regions.n: could not place {n} random squares of size {size:g}; use fewer or smaller")
     regions = [Region(door_name(layout.doors[0]), *start), *squares,
                Region(door_name(layout.doors[-1]), *goal)]
     return RegionSet(regions, initial=0, goal=len(regions) - 1)
+
+
+def _free(geometry: RoomsGeometry, points: np.ndarray) -> np.ndarray:
+    """Whether each point is free space: legal (a room or a door) and in no (closed) obstacle box, as
+    ``RoomsGeometry.in_obstacle``; one obstacle at a time, which keeps 8,064 doorway regions × 81 points ×
+    256 obstacles within a second and without a (points × obstacles) temporary."""
+    free = geometry.legal(points)
+    x, y = points[:, 0], points[:, 1]  # columns: a reduction over an axis of length 2 is slow
+    for (lo0, lo1), (hi0, hi1) in geometry.obstacles:
+        free &= ~((x >= lo0) & (x <= hi0) & (y >= lo1) & (y <= hi1))
+    return free
+
+
+def regions_without_free_state(layout: Layout, regions: RegionSet, side: int = 9) -> list[int]:
+    """Indices of the regions with no free state on a ``side × side`` grid of points over their box (as
+    ``random_regions`` tests its squares): a region in a wall, outside the layout or under an obstacle
+    can never be entered, so a run on it would train for all its rounds and report success 0."""
+    from avi_orch.envs.rooms import RoomsGeometry
+
+    geometry = RoomsGeometry(layout)
+    t = np.linspace(0.0, 1.0, side)
+    unit = np.stack(np.meshgrid(t, t), -1).reshape(-1, 2)  # (side², 2) in [0, 1]²
+    low, high = regions.low[:, :2], regions.high[:, :2]  # rooms regions are boxes over dims (0, 1)
+    points = low[:, None, :] + (high - low)[:, None, :] * unit[None]  # (K, side², 2)
+    free = _free(geometry, points.reshape(-1, 2)).reshape(points.shape[:2]).any(1)
+    return [int(i) for i in np.flatnonzero(~free)]
 
 
 def doorway_edges(layout: Layout, regions: RegionSet) -> Edges:

@@ -7,8 +7,10 @@ call ``write_payload`` and return the ``ArtifactRef``; only the coordinator writ
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
+import json
 import os
 import re
 import time
@@ -35,6 +37,32 @@ class StoreError(RuntimeError):
 
 class ChecksumError(StoreError):
     """An artifact's bytes do not match its recorded checksum."""
+
+
+NO_SPACE = os.strerror(errno.ENOSPC)  # "No space left on device": what a job's error text says on a full disk
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+class DiskFull(StoreError):
+    """A write failed because the store's filesystem is full (or over its quota); ``detail`` says which."""
+
+    errno = errno.ENOSPC
+
+    def __init__(self, detail: str, hint: str = "free space, then run the command again") -> None:
+        super().__init__(f"the store's disk is full ({detail}); {hint}")
+        self.detail = detail
+
+
+def is_disk_full(exc: BaseException | None) -> bool:
+    """Whether ``exc`` or an exception it was raised from is ENOSPC/EDQUOT (torch, for one, reports a
+    failed write as a RuntimeError raised while handling the OSError)."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, DiskFull) or (isinstance(exc, OSError) and exc.errno in _FULL):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 @dataclass(frozen=True)
@@ -70,24 +98,58 @@ def write_payload(root: str | Path, kind: str, key: str, payload: pd.DataFrame |
     fmt = "parquet" if isinstance(payload, pd.DataFrame) else "npz" if isinstance(payload, Arrays) else "torch"
     rel = object_path(kind, key, fmt)
     final = root / rel
-    final.parent.mkdir(parents=True, exist_ok=True)
     tmp = root / "tmp" / f"{key}.{os.getpid()}.{time.monotonic_ns()}{FORMATS[fmt]}"  # pid: see clean_tmp
-    tmp.parent.mkdir(parents=True, exist_ok=True)
-    with open(tmp, "wb") as f:
-        if fmt == "parquet":
-            pq.write_table(pa.Table.from_pandas(payload, preserve_index=False), f)
-        elif fmt == "npz":
-            np.savez(f, **payload)
-        else:
-            torch.save(payload, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            if fmt == "parquet":
+                pq.write_table(pa.Table.from_pandas(payload, preserve_index=False), f)
+            elif fmt == "npz":
+                np.savez(f, **payload)
+            else:
+                torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)  # never leave a half-written file, least of all on a full disk
+        if is_disk_full(exc):  # the text names ENOSPC, so a job's error says why it failed
+            raise DiskFull(f"writing {rel}: {NO_SPACE}") from None
+        raise
     return ArtifactRef(key, kind, fmt, rel, sha256_of(final), final.stat().st_size)
+
+
+def write_file(root: str | Path, target: Path, data: bytes) -> None:
+    """Write a small file of the store (a manifest) whole or not at all: a temporary file in ``tmp/``
+    (same filesystem, named for ``clean_tmp``), fsync, rename."""
+    tmp = Path(root) / "tmp" / f"manifest.{os.getpid()}.{time.monotonic_ns()}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_json(root: str | Path, target: Path, obj: Any) -> None:
+    write_file(root, target, (json.dumps(obj, sort_keys=True, indent=1) + "\n").encode())
 
 
 KEY = re.compile(r"[0-9a-f]{32}")
 KIND = re.compile(r"[a-z][a-z_]{0,31}")
+
+
+def manifest_path(kind: str, key: str) -> str:
+    """The sidecar beside a payload (``objects/<kind>/<k[:2]>/<k>.json``): its catalog row, so the
+    catalog can be rebuilt from the objects (``avi-orch fsck --rebuild``)."""
+    if not (KEY.fullmatch(key) and KIND.fullmatch(kind)):
+        raise StoreError(f"artifact {key[:40]!r} of kind {kind[:40]!r} has a damaged catalog row; "
+                         "run 'avi-orch fsck' to check the store")
+    return f"objects/{kind}/{key[:2]}/{key}.json"
 
 
 def payload_path(root: str | Path, ref: ArtifactRef) -> Path:

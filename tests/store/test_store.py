@@ -20,7 +20,7 @@ def test_key_depends_on_content_not_on_names():
 
 def test_atomic_write_leaves_no_temporary_file(tmp_path):
     store = Store(tmp_path)
-    ref = write_payload(tmp_path, "adp", "k" * 32, pd.DataFrame({"x": [1, 2, 3]}))
+    ref = write_payload(tmp_path, "adp", "c" * 32, pd.DataFrame({"x": [1, 2, 3]}))
     assert (tmp_path / ref.path).exists()
     assert list((tmp_path / "tmp").iterdir()) == []
     store.commit(ref, [], {"c": 1}, {"samples": 5})
@@ -37,13 +37,13 @@ def test_failed_write_leaves_nothing_in_place(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "replace", boom)
     with pytest.raises(OSError):
-        write_payload(tmp_path, "adp", "q" * 32, pd.DataFrame({"x": [1]}))
+        write_payload(tmp_path, "adp", "d" * 32, pd.DataFrame({"x": [1]}))
     assert not list((tmp_path / "objects").rglob("*.parquet"))
 
 
 def test_checksum_mismatch_is_detected_and_quarantined(tmp_path):
     store = Store(tmp_path)
-    ref = write_payload(tmp_path, "policy", "p" * 32, {"w": torch.ones(3)})
+    ref = write_payload(tmp_path, "policy", "f" * 32, {"w": torch.ones(3)})
     store.commit(ref, [], {}, {})
     path = tmp_path / ref.path
     data = bytearray(path.read_bytes())
@@ -58,7 +58,7 @@ def test_checksum_mismatch_is_detected_and_quarantined(tmp_path):
 
 def test_torch_payloads_load_weights_only(tmp_path):
     Store(tmp_path)
-    ref = write_payload(tmp_path, "policy", "w" * 32, {"w": torch.arange(4.0)})
+    ref = write_payload(tmp_path, "policy", "1" * 32, {"w": torch.arange(4.0)})
     assert torch.equal(read_payload(tmp_path, ref)["w"], torch.arange(4.0))
 
 

@@ -72,3 +72,9 @@ def test_docs_tables_come_from_the_schema():
     tasks = Path(ROOT / "docs" / "TASKS.md").read_text()
     for cls, prefix in SCHEMAS:
         assert docs_table(cls, prefix) in tasks, f"docs/TASKS.md lacks the generated table of {cls.__name__}"
+
+
+def test_an_unknown_key_with_odd_characters_is_still_one_line():
+    with pytest.raises(ConfigError) as err:
+        build(ARSConfig, {"a\nb": 1}, "learner.")
+    assert "\n" not in str(err.value) and str(err.value).startswith("learner.'a\\nb': unknown key")

@@ -96,7 +96,8 @@ class ARSProgress:
     trace: dict[str, np.ndarray] | None = None  # per iteration and rollout: what ``statistics`` summarises
 
 
-TRACED = ("objective", "success", "crashed", "closest", "steps")
+TRACED = {"objective": np.float64, "success": np.bool_, "crashed": np.bool_, "closest": np.float64,
+          "steps": np.int32}  # per rollout: exact, and compact in checkpoints
 
 
 def statistics(progress: ARSProgress) -> pd.DataFrame:
@@ -147,7 +148,7 @@ def train_ars(
         progress = ARSProgress(stats=RunningStats(policy.sizes[0]) if config.normalization == "per-dimension"
                                else None)
     if progress.trace is None:
-        progress.trace = {k: np.zeros((config.iterations, 2 * n)) for k in TRACED}
+        progress.trace = {k: np.zeros((config.iterations, 2 * n), dtype) for k, dtype in TRACED.items()}
     stats = progress.stats
     while progress.iteration < config.iterations:
         delta = rng.standard_normal((n, policy.dim))
@@ -225,7 +226,7 @@ class ARS(Learner):
         state: dict[str, Any] = {f"policy.{k}": v for k, v in policy.state_dict().items()}
         state |= {"iteration": progress.iteration, "samples": progress.samples,
                   "rng": json.dumps(rng.bit_generator.state)}
-        state |= {f"trace.{k}": torch.from_numpy(v.copy()) for k, v in progress.trace.items()}
+        state |= {f"trace.{k}": torch.from_numpy(v[:progress.iteration].copy()) for k, v in progress.trace.items()}
         if progress.stats is not None:
             state |= {"stats.n": progress.stats.n, "stats.total": torch.from_numpy(progress.stats.total.copy()),
                       "stats.total_sq": torch.from_numpy(progress.stats.total_sq.copy())}
@@ -246,5 +247,9 @@ class ARS(Learner):
             stats.n = state["stats.n"]
             stats.total, stats.total_sq = state["stats.total"].numpy().copy(), state["stats.total_sq"].numpy().copy()
         rng.bit_generator.state = json.loads(state["rng"])
-        trace = {k: state[f"trace.{k}"].numpy().copy() for k in TRACED}
+        cfg: ARSConfig = job.config
+        trace = {k: np.zeros((cfg.iterations, 2 * cfg.directions), dtype) for k, dtype in TRACED.items()}
+        for k in TRACED:
+            done = state[f"trace.{k}"].numpy()
+            trace[k][:len(done)] = done
         return policy, ARSProgress(state["iteration"], state["samples"], stats, trace)

@@ -22,6 +22,7 @@ class Registry(Generic[T]):
         self.group, self.builtin = group, dict(builtin)
         self._registered: dict[str, str] = {}
         self._instances: dict[str, T] = {}
+        self._entry_points: dict[str, str] | None = None  # read once: scanning installed packages is slow
 
     def register(self, name: str, target: str) -> None:
         """Make ``name`` use the class at ``target`` (``"module:Class"``)."""
@@ -30,9 +31,9 @@ class Registry(Generic[T]):
 
     def available(self) -> dict[str, str]:
         """Name -> ``module:Class``: built-ins, then entry points, then ``register`` calls."""
-        found = dict(self.builtin)
-        found |= {ep.name: ep.value for ep in entry_points(group=self.group)}
-        return found | self._registered
+        if self._entry_points is None:
+            self._entry_points = {ep.name: ep.value for ep in entry_points(group=self.group)}
+        return self.builtin | self._entry_points | self._registered
 
     def get(self, name: str) -> T:
         """The implementation called ``name`` (``KeyError`` when there is none), one instance per process."""

@@ -322,7 +322,12 @@ def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, ech
     Store(store_root).close()  # create the catalog once, before the threads open it together
 
     def one(run: str, task: Task) -> None:
-        store = Store(store_root)
+        try:
+            store = Store(store_root)
+        except StoreError as exc:
+            status[run] = f"failed: {exc}"
+            echo(f"[{run}] failed: {exc}")
+            return
         try:
             with run_lock(store, run):
                 offset = prepare_run(store, task, run)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -72,8 +72,6 @@ class Learner(ABC):
 
     def config_dict(self, config: Any) -> dict[str, Any]:
         """The config as JSON data (part of the train jobs' identities)."""
-        from dataclasses import asdict
-
         return asdict(config)
 
     def config_from(self, data: dict[str, Any]) -> Any:

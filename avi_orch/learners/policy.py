@@ -87,12 +87,3 @@ class MLPPolicy:
             parts += [w.reshape(-1), sd[f"{2 * i}.bias"].numpy()]
         return cls(tuple(sizes), sd["action_scale"].numpy().astype(float), np.concatenate(parts).astype(float),
                    sd["obs_mean"].numpy().astype(float), sd["obs_std"].numpy().astype(float))
-
-
-def stack_forward(policies: list[MLPPolicy], which: np.ndarray, states: np.ndarray) -> np.ndarray:
-    """Actions when state i runs policy ``policies[which[i]]``: one forward per distinct policy."""
-    actions = np.zeros((len(states), len(policies[0].action_scale)))
-    for p in np.unique(which):
-        mask = which == p
-        actions[mask] = policies[p].act(states[mask])
-    return actions

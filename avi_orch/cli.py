@@ -31,14 +31,31 @@ from avi_orch.runs import (
     run_sweep,
     sweep_tasks,
 )
-from avi_orch.scheduler import default_workers, process_pool, terminate_workers
+from avi_orch.scheduler import check_dask, default_workers, process_pool, terminate_workers
 from avi_orch.store import PRUNED, DiskFull, StoreError
 from avi_orch.store.payloads import payload_path
 from avi_orch.tables import TABLES, ResultStore, open_store, table
 from avi_orch.task import Task, TaskError, load_task, parse_task
 
-store_option = click.option("--store", "store_path", default="artifacts", show_default=True,
-                            help="Artifact store folder.")  # checked by the store: one line if it is a file
+
+def _remember_catalog(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
+    ctx.meta["avi_orch.catalog"] = value
+
+
+def store_option(f):
+    """``--store`` (a folder or a URL) and ``--catalog`` (where a URL store's catalog lives), for every command."""
+    f = click.option("--catalog", "catalog", metavar="DIR", expose_value=False, callback=_remember_catalog,
+                     help="Local folder of the catalog of a store URL (default: one per URL under "
+                          "~/.cache/avi-orch).")(f)
+    # checked by the store: one line if it is a file, an unknown protocol or a backend not installed
+    return click.option("--store", "store_path", default="artifacts", show_default=True,
+                        help="Artifact store: a folder (local or a shared mount) or a URL such as "
+                             "s3://bucket/prefix (any installed fsspec backend).")(f)
+
+
+def _catalog() -> str | None:
+    ctx = click.get_current_context(silent=True)
+    return ctx.meta.get("avi_orch.catalog") if ctx is not None else None
 
 
 def _fail(message: str, code: int = 2) -> NoReturn:
@@ -78,7 +95,7 @@ def _execute(req: RunRequest, seed: int | None = None, algorithm: str | None = N
         run, evaluations = execute_run(req, click.echo)
     except KeyboardInterrupt:
         name = req.name or "RUN"
-        click.echo(f"\ninterrupted; resume with: avi-orch resume {name} --store {req.store.root}", err=True)
+        click.echo(f"\ninterrupted; resume with: avi-orch resume {name} --store {req.store.location}", err=True)
         sys.exit(130)
     except RunFailed as exc:
         click.echo(exc.detail, err=True)
@@ -92,7 +109,7 @@ def _execute(req: RunRequest, seed: int | None = None, algorithm: str | None = N
         if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
             _fail(f"cannot write {where} ({exc.strerror}); check that {req.store.root} is a writable folder")
         _fail(f"the run stopped: {exc.strerror or exc} ({where}); "
-              f"'avi-orch resume {req.name or 'RUN'} --store {req.store.root}' goes on from there", 1)
+              f"'avi-orch resume {req.name or 'RUN'} --store {req.store.location}' goes on from there", 1)
     click.echo("")
     if req.task.algorithm == "r-avi":
         plans = table(req.store, "plans", run=run)
@@ -105,8 +122,10 @@ def _execute(req: RunRequest, seed: int | None = None, algorithm: str | None = N
 def _execution_options(f):
     f = click.option("--workers", type=int, help="Worker processes (default: one per core; 0 runs jobs inline).")(f)
     f = click.option("--dask", "dask", metavar="ADDRESS",
-                     help="Run the jobs on this Dask scheduler (e.g. tcp://10.0.0.5:8786) instead of a local pool; "
-                          "the store must be on a filesystem all Dask workers share.")(f)
+                     help="Run the jobs on a Dask cluster instead of a local pool: a scheduler address "
+                          "(tcp://10.0.0.5:8786), its scheduler file (.json), or local[:N] for a LocalCluster of N "
+                          "workers started here (with its dashboard). The store must be a folder every worker "
+                          "shares, or a URL (docs/DISTRIBUTED.md).")(f)
     f = click.option("--job-timeout", type=float, help="Seconds after which a running job is killed and retried.")(f)
     f = click.option("--checkpoint-every", type=int, default=50, show_default=True,
                      help="ARS iterations between within-job checkpoints (0: none).")(f)
@@ -133,11 +152,13 @@ def _check_options(name: str | None, seed: int | None, execution: dict[str, obje
                 check_number(execution[key], "--" + key.replace("_", "-"), bounds, whole=key != "job_timeout")
     except TaskError as exc:
         _fail(str(exc))
+    if execution.get("dask") is not None and (problem := check_dask(str(execution["dask"]))):
+        _fail(problem)
 
 
 def _store(path: str, create: bool = False) -> ResultStore:
     try:
-        return open_store(path, create=create)
+        return open_store(path, create=create, catalog=_catalog())
     except StoreError as exc:  # a full disk is a failure, not bad input
         _fail(str(exc), 1 if isinstance(exc, DiskFull) else 2)
     except OSError as exc:  # the store's folder itself cannot be made or read
@@ -264,7 +285,7 @@ def results(run_name: str | None, store_path: str, table_name: str, task_name: s
             fmt: str) -> None:
     """Print a results table (of RUN_NAME, or of every run)."""
     try:
-        store = open_store(store_path)
+        store = open_store(store_path, catalog=_catalog())
         if run_name and store.run_info(run_name) is None:
             _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
         df = store.table(table_name, run=run_name)
@@ -288,7 +309,7 @@ def results(run_name: str | None, store_path: str, table_name: str, task_name: s
 def export(run_name: str, store_path: str, to_dir: str) -> None:
     """Write RUN_NAME's tables as plain Parquet files (read them with pandas.read_parquet)."""
     try:
-        store = open_store(store_path)
+        store = open_store(store_path, catalog=_catalog())
         if store.run_info(run_name) is None:
             _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
         out = Path(to_dir)
@@ -382,7 +403,7 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
     executor = process_pool(n_workers)
     click.echo(f"sweep: {len(tasks)} runs of {base.name} on {n_workers} workers, store {store_path}")
     try:
-        status = run_sweep(tasks, store_path, executor, click.echo)
+        status = run_sweep(tasks, store_path, executor, click.echo, _catalog())
     except KeyboardInterrupt:
         terminate_workers(executor)
         click.echo("interrupted; re-run the same sweep command to resume", err=True)
@@ -400,7 +421,7 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
 def runs(store_path: str) -> None:
     """List the runs in the store."""
     try:
-        store = open_store(store_path)
+        store = open_store(store_path, catalog=_catalog())
     except StoreError as exc:
         _fail(str(exc))
     click.echo(format_table(store.table("runs")))
@@ -435,7 +456,9 @@ def fsck(store_path: str, rebuild: bool, yes: bool) -> None:
     from avi_orch.store import fsck as store_fsck
 
     try:
-        report = store_fsck.rebuild(store_path, yes) if rebuild else store_fsck.check(store_path, yes)
+        catalog = _catalog()
+        report = store_fsck.rebuild(store_path, yes, catalog) if rebuild else store_fsck.check(store_path, yes,
+                                                                                              catalog)
     except StoreError as exc:
         _fail(str(exc), 1 if isinstance(exc, DiskFull) else 2)
     click.echo(report.text())

@@ -11,10 +11,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from avi_orch.keys import companion_identity, identity, store_key
 from avi_orch.learners import LEARNERS
+from avi_orch.planning import plan_path
 from avi_orch.scheduler import Scheduler
 from avi_orch.stages import STAGES, JobSpec
 from avi_orch.store import ArtifactRef, Store, StoreError
@@ -85,6 +87,8 @@ class AAVI:
                         "v_min": ravi.v_min, "round": i}
         else:
             est_cfg = {"estimate_rollouts": avi.estimate_rollouts, "round": i, "start_sampling": avi.start_sampling}
+            if avi.shared_estimate_rollouts:  # only then: the faithful setting keeps its identities
+                est_cfg["shared_rollouts"] = True
             plan_cfg = {"vi_sweeps": avi.vi_sweeps, "vi_tolerance": avi.vi_tolerance, "v_min": avi.v_min,
                         "round": i}
         est = self._spec("estimate", est_cfg, {"policies": policies, "distribution": distribution}, "", i)
@@ -97,39 +101,81 @@ class AAVI:
     def _samples(outcomes: list[Any]) -> int:
         return sum(int(x.meta["samples"]) for x in outcomes if STAGES[x.spec.kind].counts_samples)
 
-    def _evaluate(self, plan: JobSpec, policies: list[str], samples: int, i: int, rounds: int) -> None:
-        ev = self._spec("evaluate", {"episodes": self.task.evaluation.episodes, "samples": samples, "round": i},
-                        {"plan": plan.key, "policies": policies}, "", i)
-        self.scheduler.run_batch([ev])
+    def _evaluation(self, plan: JobSpec, policies: list[str], samples: int, i: int) -> JobSpec:
+        return self._spec("evaluate", {"episodes": self.task.evaluation.episodes, "samples": samples, "round": i},
+                          {"plan": plan.key, "policies": policies}, "", i)
+
+    def _report(self, ev: JobSpec, rounds: int) -> None:
         row = self.store.read(ev.key).iloc[0]
-        self.echo(f"round {i:>2}/{rounds}  samples {samples:>11,}  success {row.success_rate:.3f}  "
+        self.echo(f"round {ev.round:>2}/{rounds}  samples {int(row.samples):>11,}  success {row.success_rate:.3f}  "
                   f"return {row.discounted_return:.3f}  wall {self.scheduler.wall_of(ev.key):6.1f}s  plan {row.plan}")
 
+    def _evaluate(self, plan: JobSpec, policies: list[str], samples: int, i: int, rounds: int) -> None:
+        ev = self._evaluation(plan, policies, samples, i)
+        self.scheduler.run_batch([ev])
+        self._report(ev, rounds)
+
     def run(self, policies: list[str] | None = None, distribution: str | None = None) -> pd.DataFrame:
-        """All rounds; ``policies`` and ``distribution`` seed the first round (fine-tuning stored options)."""
+        """All rounds; ``policies`` and ``distribution`` seed the first round (fine-tuning stored options).
+
+        Round i's evaluation needs nothing of round i+1, so it runs at the head of round i+1's train batch
+        instead of alone while a core idles. Train jobs start longest first (by the env steps each edge
+        took last round), which shortens the wait for a batch's last job."""
         task, avi = self.task, self.task.avi
         current: list[str | None] = list(policies) if policies else [None] * len(self.options)
         samples = 0
         learner = task.learner_config()
+        budgets = Budgets(avi, learner, self.learner.budget, len(self.options))
+        work = [0] * len(self.options)  # env steps of each edge's last train job
+        evaluation: JobSpec | None = None  # the previous round's, not run yet
         for i in range(1, avi.rounds + 1):
             train = [
-                self._spec("train", {"source": q, "target": t, "learner": learner, "round": i,
-                                     "start_sampling": avi.start_sampling},
+                self._spec("train", {"source": q, "target": t, "learner": budgets.learner(o),
+                                     "round": i, "start_sampling": avi.start_sampling, **budgets.stop(o)},
                            self._train_inputs(current[o], distribution), option_name(self.names, q, t), i)
                 for o, (q, _, t) in enumerate(self.options)
             ]
-            samples += self._samples(self.scheduler.run_batch(train))
+            order = sorted(range(len(train)), key=lambda o: -work[o])
+            # the evaluation goes first: it finishes (and its wall time is taken) as soon as it would alone
+            outcomes = self.scheduler.run_batch(([evaluation] if evaluation else []) + [train[o] for o in order])
+            metas = [{}] * len(train)
+            for o, outcome in zip(order, outcomes[1:] if evaluation else outcomes, strict=True):
+                work[o], metas[o] = int(outcome.meta.get("samples", 0)), outcome.meta
+            samples += self._samples(outcomes)
+            if evaluation is not None:
+                self._report(evaluation, avi.rounds)
             trained = [s.key for s in train]
             current = list(trained)
             plan, n = self._estimate_and_plan(trained, distribution, i)
             samples += n
+            if budgets.on:
+                budgets.next_round(metas, self._plan_options(plan.key), self._estimated_success(plan))
             if avi.alternation:
                 col = self._spec("collect", {"collect_rollouts": avi.collect_rollouts, "round": i},
                                  {"plan": plan.key, "policies": trained, "distribution": distribution}, "", i)
                 samples += self._samples(self.scheduler.run_batch([col]))
                 distribution = col.key
-            self._evaluate(plan, trained, samples, i, avi.rounds)
+            evaluation = self._evaluation(plan, trained, samples, i)
+        if evaluation is not None:
+            self.scheduler.run_batch([evaluation])
+            self._report(evaluation, avi.rounds)
         return table(self.store, "evaluations", run=self.scheduler.run)
+
+    def _plan_options(self, plan_key: str) -> list[int]:
+        """The options the plan walks from the initial region, in order."""
+        frame = self.store.read(plan_key)
+        policy = np.array([*frame.option.to_numpy(), -1])  # the "none" sink has no option
+        path = plan_path(policy, self.task.edges, self.task.regions.initial)
+        index = {(q, j): o for o, (q, j, _) in enumerate(self.options)}
+        return [index[(q, int(policy[q]))] for q in path if policy[q] >= 0 and (q, int(policy[q])) in index]
+
+    def _estimated_success(self, plan: JobSpec) -> list[float | None]:
+        """Each option's success in its estimation rollouts this round (None without a success column)."""
+        adp = self.store.read(plan.inputs["adp"].key)
+        if "success" not in adp:
+            return [None] * len(self.options)
+        first = adp.drop_duplicates(["source", "option"]).set_index(["source", "option"]).success
+        return [float(first.get((self.names[q], j), np.nan)) for q, j, _ in self.options]
 
     def plan_only(self, policies: list[str], distribution: str | None) -> pd.DataFrame:
         """R-AVI transfer: bounds, robust plan and evaluation with stored options; no training."""
@@ -141,6 +187,48 @@ class AAVI:
         plan, samples = self._estimate_and_plan(policies, distribution, 1)
         self._evaluate(plan, policies, samples, 1, 1)
         return table(self.store, "evaluations", run=self.scheduler.run)
+
+
+class Budgets:
+    """Adaptive budgets (``avi.stop_success`` > 0; docs/TASKS.md). Each round every option gets its
+    learner's budget (ARS iterations, TD3 steps) plus what ``next_round`` granted it, and a stop rule
+    with its last estimation success as the prior. What options that stopped left unused goes, in the
+    next round, to options that did not stop: those on the current plan first, in plan order, at most
+    one base budget each; the rest waits for a later round. Everything is decided from stored outputs,
+    so a resumed run makes the same jobs. With ``stop_success = 0`` nothing changes: no job's
+    identity carries a stop rule or a changed budget."""
+
+    def __init__(self, avi: Any, config: dict[str, Any], field: str, n_options: int) -> None:
+        self.on = avi.stop_success > 0
+        self.success, self.window, self.reallocate = float(avi.stop_success), int(avi.stop_window), avi.reallocate
+        self.config, self.field, self.base = config, field, int(config[field])
+        self.extra = [0] * n_options
+        self.prior: list[float | None] = [None] * n_options
+        self.pool = 0  # unused budget not granted yet
+
+    def learner(self, o: int) -> dict[str, Any]:
+        """Option o's learner config: the task's, with its granted budget."""
+        return self.config if not self.extra[o] else self.config | {self.field: self.base + self.extra[o]}
+
+    def stop(self, o: int) -> dict[str, Any]:
+        if not self.on:
+            return {}
+        return {"stop": {"success": self.success, "window": self.window, "prior": self.prior[o]}}
+
+    def next_round(self, metas: list[dict[str, Any]], plan: list[int], success: list[float | None]) -> None:
+        granted = [self.base + e for e in self.extra]
+        stopped = [bool(m.get("stopped_early", False)) for m in metas]
+        self.pool += sum(g - int(m.get("used", g)) for g, m, s in zip(granted, metas, stopped, strict=True) if s)
+        self.prior = [None if x is None or np.isnan(x) else x for x in success]
+        self.extra = [0] * len(metas)
+        if not self.reallocate:
+            self.pool = 0
+            return
+        learning = [o for o in range(len(metas)) if not stopped[o]]
+        first = [o for o in dict.fromkeys(plan) if not stopped[o]]
+        for o in first + [o for o in learning if o not in first]:
+            give = min(self.pool, self.base)
+            self.extra[o], self.pool = give, self.pool - give
 
 
 def expected_jobs(task: Task) -> int:

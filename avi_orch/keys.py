@@ -97,11 +97,17 @@ def _imports(tree: ast.AST, roots: set[str]) -> set[str]:
     return {m for m in found if m.split(".")[0] in roots and m != "avi_orch"}
 
 
+@cache
 def _tokens(path: Path) -> str:
     """The module's source as tokens: comments and layout do not count, code and docstrings do."""
     skip = {tokenize.COMMENT, tokenize.NL, tokenize.INDENT, tokenize.DEDENT, tokenize.ENCODING}
     toks = tokenize.tokenize(io.BytesIO(path.read_bytes()).readline)
     return " ".join(t.string if t.type != tokenize.NEWLINE else "\n" for t in toks if t.type not in skip)
+
+
+@cache
+def _file_imports(path: Path, roots: frozenset[str]) -> set[str]:
+    return _imports(ast.parse(path.read_bytes()), set(roots))
 
 
 @cache
@@ -118,7 +124,7 @@ def module_closure(name: str) -> frozenset[str]:
         if path is None:
             continue
         seen.add(mod)
-        todo += sorted(_imports(ast.parse(path.read_bytes()), roots) - seen)
+        todo += sorted(_file_imports(path, frozenset(roots)) - seen)
     return frozenset(seen)
 
 

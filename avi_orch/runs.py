@@ -24,7 +24,7 @@ from avi_orch.graph import AAVI, expected_jobs, option_name
 from avi_orch.learners import LEARNERS
 from avi_orch.progress import progress_printer
 from avi_orch.regions import reachable
-from avi_orch.scheduler import DaskExecutor, InlineExecutor, JobFailed, Scheduler, default_workers, process_pool
+from avi_orch.scheduler import InlineExecutor, JobFailed, Scheduler, connect_dask, default_workers, process_pool
 from avi_orch.stages import STAGES
 from avi_orch.store import DiskFull, Store, StoreError, is_disk_full
 from avi_orch.store.locks import file_lock, store_lock
@@ -51,19 +51,22 @@ def run_lock(store: Store, run: str) -> Iterator[None]:
     """One coordinator per run (a second ``avi-orch run`` on the same run is refused), and no
     ``gc`` or ``fsck`` while any run is running: runs share the store's lock (``store.locks``)."""
     path = store.run_dir(run) / "lock"
-    with file_lock(store.root / "lock", False, f"'avi-orch gc' or 'fsck' is working on {store.root}; run again "
+    with file_lock(store.root / "lock", False, f"'avi-orch gc' or 'fsck' is working on {store.location}; run again "
                    "when it has finished"), \
             file_lock(path, True, f"run {run!r} is already running in another process (lock {path}); "
-                      "wait for it or pick another --name") as f:
+                      "wait for it or pick another --name") as f, store.lease():
         f.truncate(0)
         f.write(str(os.getpid()))
         f.flush()
         yield
 
 
+@contextmanager
 def gc_lock(store: Store) -> Iterator[Any]:
-    """The store to itself: refused while any run (or sweep) is running in it."""
-    return store_lock(store.root, "avi-orch gc")
+    """The store to itself: refused while any run (or sweep) is running in it (on this machine: the
+    flock; on any machine, for a remote store: the coordinator lease)."""
+    with store_lock(store.root, "avi-orch gc") as f, store.lease():
+        yield f
 
 
 def prepare_run(store: Store, task: Task, run: str, force: bool = False, options_from: str | None = None) -> float:
@@ -81,7 +84,7 @@ def prepare_run(store: Store, task: Task, run: str, force: bool = False, options
     elif info["task_hash"] != task.content_hash():
         if not force:
             raise RunError(f"run {run!r} was started with a different task (stored in "
-                           f"{store.root / 'runs' / run / 'task.toml'}); use a new --name, or --force to continue "
+                           f"{store.location}/runs/{run}/task.toml); use a new --name, or --force to continue "
                            "it with the changed task (stages whose inputs changed are recomputed)")
         store.update_run_task(run, task.content_hash(), task.seed, task.source_text)
     store.set_status(run, "running")
@@ -123,12 +126,26 @@ def execute_run(req: RunRequest, echo: Echo) -> tuple[str, pd.DataFrame]:
     run = req.name = check_name(req.name, "--name") if req.name is not None else (
         f"{task.name}-from-{req.options_from}" if req.options_from else default_run_name(task))
     n_workers = default_workers() if req.workers is None else req.workers
-    if req.dask:
-        factory: Callable[[], Executor] = lambda: DaskExecutor(req.dask)  # noqa: E731
-    elif n_workers == 0:
-        factory = InlineExecutor
+    if req.dask:  # connected before anything is written: an address nothing answers at is one line
+        try:
+            dask = connect_dask(req.dask)
+        except ValueError as exc:
+            raise RunError(str(exc)) from None
+        try:
+            return _execute_run(req, echo, task, run, policies, distribution, lambda: dask, n_workers)
+        finally:
+            dask.shutdown(wait=False, cancel_futures=True)  # a no-op once the scheduler closed it
+    if n_workers == 0:
+        factory: Callable[[], Executor] = InlineExecutor
     else:
         factory = lambda: process_pool(n_workers)  # noqa: E731
+    return _execute_run(req, echo, task, run, policies, distribution, factory, n_workers)
+
+
+def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: list[str] | None,
+                 distribution: str | None,
+                 factory: Callable[[], Executor], n_workers: int) -> tuple[str, pd.DataFrame]:
+    store = req.store
     origin = json.dumps({"run": req.options_from, "algorithm": task.algorithm}) if req.options_from else None
     with run_lock(store, run):
         offset = prepare_run(store, task, run, req.force, origin)
@@ -136,7 +153,9 @@ def execute_run(req: RunRequest, echo: Echo) -> tuple[str, pd.DataFrame]:
                 else f"{task.algorithm}, {task.avi.rounds} rounds")
         echo(f"run {run}: task {task.name}, seed {task.seed}, {sum(map(len, task.edges))} options "
              f"({task.learner_kind}), {what}, {('dask ' + req.dask) if req.dask else (n_workers or 'inline')} "
-             f"workers, store {store.root}" + (" (resuming)" if offset else ""))
+             f"workers, store {store.location}" + (" (resuming)" if offset else ""))
+        if req.dask and (link := getattr(factory(), "dashboard", "")):
+            echo(f"Dask dashboard: {link}")
         scheduler = Scheduler(store, run, factory, clock_offset=offset, on_event=progress_printer(echo, req.tty),
                               job_timeout=req.job_timeout, checkpoint_every=req.checkpoint_every,
                               checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts)
@@ -151,7 +170,7 @@ def execute_run(req: RunRequest, echo: Echo) -> tuple[str, pd.DataFrame]:
                 store.set_status(run, "interrupted")
             except (StoreError, OSError):
                 pass  # too full even for that: a run marked running whose lock nobody holds reads as interrupted
-            return DiskFull(detail, f"free space, then 'avi-orch resume {run} --store {store.root}'")
+            return DiskFull(detail, f"free space, then 'avi-orch resume {run} --store {store.location}'")
 
         try:
             if req.options_from and task.algorithm == "r-avi":
@@ -187,7 +206,7 @@ def run_status(store: Store, run: str) -> str:
     """A plain-text status report of a run, from the store alone."""
     info = store.run_info(run)
     if info is None:
-        raise RunError(f"no run named {run!r} in {store.root}; see 'avi-orch runs'")
+        raise RunError(f"no run named {run!r} in {store.location}; see 'avi-orch runs'")
     try:
         task = parse_task(info["task"], f"{run}/task.toml")
     except TaskError as exc:
@@ -250,7 +269,7 @@ def final_options(store: Store, run: str) -> tuple[dict[str, str], str | None, T
     """The last round's option policies of a run by edge name, its last distribution D and its task."""
     info = store.run_info(run)
     if info is None:
-        raise RunError(f"--options-from: no run named {run!r} in {store.root}; see 'avi-orch runs'")
+        raise RunError(f"--options-from: no run named {run!r} in {store.location}; see 'avi-orch runs'")
     refs = store.run_refs(run)
     options = refs[refs.stage.isin(["train", "option"])]
     if options.empty:
@@ -312,18 +331,19 @@ def sweep_tasks(base: Task, seeds: list[int], overrides: list[str], origin: str)
     return out
 
 
-def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, echo: Echo) -> dict[str, str]:
+def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, echo: Echo,
+              catalog: str | None = None) -> dict[str, str]:
     """Run several runs at once on one shared executor, so their jobs interleave on the pool.
 
     Each run has its own thread, store connection, lock and scheduler; runs whose jobs have
     identical keys share the artifacts through the store. Returns each run's final status.
     """
     status: dict[str, str] = {}
-    Store(store_root).close()  # create the catalog once, before the threads open it together
+    Store(store_root, catalog=catalog).close()  # create the catalog once, before the threads open it together
 
     def one(run: str, task: Task) -> None:
         try:
-            store = Store(store_root)
+            store = Store(store_root, catalog=catalog)
         except StoreError as exc:
             status[run] = f"failed: {exc}"
             echo(f"[{run}] failed: {exc}")

@@ -59,6 +59,8 @@ class ResultStore(Store):
         return table(self, name, run)
 
 
-def open_store(path: str | Path = "artifacts", create: bool = False) -> ResultStore:
-    """Open an existing store (``create=True`` makes a new one)."""
-    return ResultStore(path, create=create)
+def open_store(path: str | Path = "artifacts", create: bool = False, catalog: str | Path | None = None) -> ResultStore:
+    """Open an existing store (``create=True`` makes a new one): a folder, or a URL such as
+    ``s3://bucket/prefix`` whose catalog is kept in the local folder ``catalog`` (default: one per URL in
+    the user's cache)."""
+    return ResultStore(path, create=create, catalog=catalog)

@@ -40,6 +40,15 @@ class AVIConfig:
     collect_rollouts: int = setting(200, "Plan-walk rollouts per plan edge per round.", gt=0)
     estimate_rollouts: int = setting(50, "Rollouts per option for R, and again for P (separate, as the code).",
                                      gt=0)
+    shared_estimate_rollouts: bool = setting(False, "Estimate R and P from the same `estimate_rollouts` "
+                                                    "rollouts (half the estimation samples; the code draws "
+                                                    "two sets).")
+    stop_success: float = setting(0.0, "Adaptive budgets: an option ends its round once the success of its last "
+                                        "`stop_window` training rollouts (and of its last estimation) is at least "
+                                        "this; 0: never (the paper).", ge=0, le=1)
+    stop_window: int = setting(100, "Training rollouts (ARS) or episodes (TD3) the stop rule looks back over.", gt=0)
+    reallocate: bool = setting(True, "With `stop_success`: the budget options leave unused goes to options still "
+                                     "learning next round, those on the plan first (at most one budget extra each).")
     vi_sweeps: int = setting(500, "Value-iteration sweeps.", gt=0)
     vi_tolerance: float = setting(0.0, "Stop value iteration when the sup-norm change is below this "
                                        "(0: always `vi_sweeps`, as the code).", ge=0)
@@ -67,7 +76,7 @@ class Task:
     seed: int
     algorithm: str
     family: str  # env.kind
-    env: Any  # the family's description of the environment (a rooms ``Layout``, an ant env config)
+    env: Any  # the family's description of the environment (a rooms ``RoomsEnvironment``, an ant env config)
     regions: RegionSet
     edges: Edges
     horizon: int

@@ -27,5 +27,10 @@ show "3000-deep TOML" $A check deep.toml
 show "--seed -1" $A run ok.toml --store s2 --seed -1 --workers 0
 show "--name ../../x" $A run ok.toml --store s3 --name ../../x
 show "--store is a file" $A runs --store ok.toml
-echo "nothing written: $(ls -d s1 s2/runs/x* s3 ../x 2>/dev/null | tr '\n' ' ')"
+show "--dask local:abc" $A run ok.toml --store s4 --dask local:abc
+show "--dask local:0" $A run ok.toml --store s4 --dask local:0
+show "--dask unreachable" env DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT=2s $A run ok.toml --store s5 --dask tcp://127.0.0.1:9
+show "--store zzz://b/x" $A run ok.toml --store zzz://b/x --catalog c1
+show "--store s3:// (no bucket)" $A runs --store s3://
+echo "nothing written: $(ls -d s1 s2/runs/x* s3 s4 s5/runs/x* c1 ../x 2>/dev/null | tr '\n' ' ')"
 rm -rf "$W"

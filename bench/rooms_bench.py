@@ -5,7 +5,10 @@ store's evaluations table, the wall seconds and samples to the first round with
 success >= 0.9 and the total wall seconds; then the batched and B=1 rooms env
 throughput and the ARS throughput (env steps/s) on one core.
 
-    python bench/rooms_bench.py [--store artifacts/bench] [--task jobs/nine_rooms.toml] [--rounds N]
+    python bench/rooms_bench.py [--store artifacts/bench] [--task jobs/nine_rooms.toml] [--engines compiled,numpy]
+
+With several engines the task runs once per engine (``[env] engine`` set in a copy of the task file),
+one after the other, in the same store.
 """
 
 from __future__ import annotations
@@ -39,25 +42,28 @@ def env_throughput(batch: int, seconds: float = 2.0) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def nine_rooms_problem():
+def nine_rooms_problem(engine: str = "compiled"):
     """9-Rooms with doorway regions, options of at most 21 steps, gamma 0.99 (the rooms family's problem)."""
     from avi_orch.families import FAMILIES
     from avi_orch.task import task_from_dict
 
     task = task_from_dict({"name": "bench", "env": {"kind": "rooms", "layout": "nine-rooms", "option_horizon": 20,
-                                                    "gamma": 0.99}, "regions": {"kind": "doorways"}}, "bench")
+                                                    "gamma": 0.99, "engine": engine},
+                           "regions": {"kind": "doorways"}}, "bench")
     return FAMILIES.get(task.family).problem(task.problem())
 
 
-def ars_throughput(seconds: float = 4.0) -> tuple[float, float]:
+def ars_throughput(engine: str, seconds: float = 4.0) -> tuple[float, float]:
+    """Env steps/s and iterations/s of ``train_ars`` on edge 1 -> 3 of 9-Rooms, one core, shipped settings."""
     from avi_orch.learners.ars import ARSConfig, train_ars
     from avi_orch.learners.policy import MLPPolicy
 
-    problem = nine_rooms_problem()
+    problem = nine_rooms_problem(engine)
     regions = problem.regions
     rng = np.random.default_rng(0)
     policy = MLPPolicy.initial((2, 30, 30, 2), np.array([1.0, np.pi / 2]), rng)
-    cfg = ARSConfig(iterations=20)  # the shipped settings
+    cfg = ARSConfig(iterations=20)
+    train_ars(policy, cfg, problem, 1, 3, lambda k, r: regions.sample_centre(1, k, r), rng)  # numba's cache
     samples, iterations, t0 = 0, 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         policy, progress = train_ars(policy, cfg, problem, 1, 3, lambda k, r: regions.sample_centre(1, k, r), rng)
@@ -67,42 +73,80 @@ def ars_throughput(seconds: float = 4.0) -> tuple[float, float]:
     return samples / dt, iterations / dt
 
 
+def task_with_engine(task: str, engine: str, folder: Path, rounds: int | None = None) -> str:
+    """A copy of the task file with ``[env] engine`` (and ``[avi] rounds``) set."""
+    import tomllib
+
+    import tomli_w
+
+    data = tomllib.loads(Path(task).read_text())
+    data.setdefault("env", {})["engine"] = engine
+    if rounds is not None:
+        data.setdefault("avi", {})["rounds"] = rounds
+    folder.mkdir(parents=True, exist_ok=True)
+    out = folder / f"{Path(task).stem}-{engine}.toml"
+    out.write_text(tomli_w.dumps(data))
+    return str(out)
+
+
+def run_task(args: argparse.Namespace, task: str, label: str) -> None:
+    from avi_orch import open_store
+
+    name = f"{args.name or f'bench-{Path(args.task).stem}-{int(time.time())}'}-{label}"
+    cmd = [sys.executable, "-m", "avi_orch.cli", "run", task, "--store", args.store, "--name", name]
+    if args.seed is not None:
+        cmd += ["--seed", str(args.seed)]
+    if args.workers is not None:
+        cmd += ["--workers", str(args.workers)]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    total = time.perf_counter() - t0
+    store = open_store(args.store)
+    ev = store.table("evaluations", run=name)
+    jobs = store.table("jobs", run=name)
+    print(f"[{label}] task {args.task}  run {name}  rounds {len(ev)}")
+    hit = ev[ev.success_rate >= 0.9]
+    if len(hit):
+        first = hit.iloc[0]
+        print(f"[{label}] first success >= 0.9: round {int(first.iteration)}, {first.wall_seconds:.1f} s, "
+              f"{int(first.samples):,} samples (success {first.success_rate:.3f})")
+    else:
+        print(f"[{label}] no round reached success 0.9 (best {ev.success_rate.max():.3f})")
+    print(f"[{label}] final round: success {ev.success_rate.iloc[-1]:.3f}, return "
+          f"{ev.discounted_return.iloc[-1]:.3f}, {int(ev.samples.iloc[-1]):,} samples")
+    print(f"[{label}] total wall: {ev.wall_seconds.iloc[-1]:.1f} s in the run, {total:.1f} s for the whole command")
+    workers = args.workers or os.cpu_count() or 1
+    busy = jobs.end.max() - jobs.start.min()
+    per_worker = jobs.seconds.sum() / workers
+    print(f"[{label}] jobs: {len(jobs)}, {jobs.seconds.sum():.1f} s in all = {per_worker:.1f} s per worker; "
+          f"first start to last end {busy:.1f} s ({100 * (busy / per_worker - 1):+.1f}% over the job time per "
+          f"worker)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", default="artifacts/bench")
     ap.add_argument("--task", default=str(ROOT / "jobs" / "nine_rooms.toml"))
-    ap.add_argument("--name", default=None, help="run name (default: bench-<task stem>-<time>)")
+    ap.add_argument("--name", default=None, help="run name prefix (default: bench-<task stem>-<time>)")
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--rounds", type=int, default=None, help="override the task's avi.rounds")
+    ap.add_argument("--engines", default="compiled",
+                    help="comma-separated env.engine values to run the task with (e.g. compiled,numpy)")
     ap.add_argument("--skip-run", action="store_true", help="only measure throughput")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-    from avi_orch import open_store
-
+    engines = [e.strip() for e in args.engines.split(",") if e.strip()]
     if not args.skip_run:
-        name = args.name or f"bench-{Path(args.task).stem}-{int(time.time())}"
-        cmd = [sys.executable, "-m", "avi_orch.cli", "run", args.task, "--store", args.store, "--name", name]
-        if args.seed is not None:
-            cmd += ["--seed", str(args.seed)]
-        t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-        total = time.perf_counter() - t0
-        ev = open_store(args.store).table("evaluations", run=name)
-        hit = ev[ev.success_rate >= 0.9]
-        print(f"task {args.task}  run {name}  rounds {len(ev)}")
-        if len(hit):
-            first = hit.iloc[0]
-            print(f"first success >= 0.9: round {int(first.iteration)}, {first.wall_seconds:.1f} s, "
-                  f"{int(first.samples):,} samples (success {first.success_rate:.3f})")
-        else:
-            print(f"no round reached success 0.9 (best {ev.success_rate.max():.3f})")
-        print(f"final round: success {ev.success_rate.iloc[-1]:.3f}, return {ev.discounted_return.iloc[-1]:.3f}, "
-              f"{int(ev.samples.iloc[-1]):,} samples")
-        print(f"total wall: {ev.wall_seconds.iloc[-1]:.1f} s in the run, {total:.1f} s for the whole command")
+        for engine in engines:
+            run_task(args, task_with_engine(args.task, engine, Path(args.store) / "tasks", args.rounds), engine)
     for b in (1, 60, 4096):
         print(f"rooms env throughput B={b:>4}: {env_throughput(b):>12,.0f} state-steps/s")
-    steps, its = ars_throughput()
-    print(f"ARS (30 directions, 60 rollouts per batched step): {steps:,.0f} env steps/s, {its:.0f} iterations/s")
+    for engine in engines:
+        steps, its = ars_throughput(engine)
+        print(f"ARS, {engine} engine (30 directions, 60 rollouts per iteration): {steps:,.0f} env steps/s, "
+              f"{its:.0f} iterations/s")
 
 
 if __name__ == "__main__":

@@ -38,6 +38,22 @@ class Actor(Protocol):
     def __call__(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray: ...
 
 
+@dataclass(frozen=True)
+class TanhMLP:
+    """A batch of tanh MLPs as plain arrays. An actor that has one as its ``mlp`` attribute lets a
+    family with compiled rollouts run the policy inside its kernel instead of calling back into Python.
+
+    Layer l is ``x ← relu(x Wₗᵀ + bₗ)`` (tanh on the last, times ``action_scale``) on the normalised
+    observation ``(obs − obs_mean) / obs_std``; ``params`` (P, D) holds each layer's W (out, in)
+    row-major, then b; rollout i runs ``params[i]`` (P = 1: one policy for all)."""
+
+    sizes: tuple[int, ...]
+    params: np.ndarray
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    action_scale: np.ndarray
+
+
 StartSampler = Callable[[int, np.random.Generator], np.ndarray]
 
 
@@ -176,7 +192,7 @@ class StartStates:
 class EnvSection:
     """The family-specific part of a parsed task: the problem's environment, regions and graph."""
 
-    env: Any  # the family's own description (a rooms ``Layout``, an ant maze name)
+    env: Any  # the family's own description (a rooms ``RoomsEnvironment``, an ant maze name)
     regions: RegionSet
     edges: Edges
     horizon: int

@@ -17,7 +17,16 @@ import numpy as np
 from avi_orch.config import ConfigError, build, check_keys, check_number, setting, shown
 from avi_orch.envs.layouts import Layout, LayoutError, builtin_layout
 from avi_orch.envs.rooms import ACTION_HIGH, RoomsGeometry
-from avi_orch.families.base import Actor, EdgeMDP, EnvSection, Family, OptionRollouts, Problem, TaskRollouts
+from avi_orch.families.base import (
+    Actor,
+    EdgeMDP,
+    EnvSection,
+    Family,
+    OptionRollouts,
+    Problem,
+    TanhMLP,
+    TaskRollouts,
+)
 from avi_orch.families.rooms_regions import (
     doorway_edges,
     doorway_regions,
@@ -38,6 +47,7 @@ EDGE_KINDS = ("derived", "k-nearest", "explicit")
 MAX_HORIZON = 100_000
 MAX_RANDOM_REGIONS = 1000
 MAX_EXPLICIT_REGIONS = 1000
+ENGINES = ("compiled", "numpy")
 
 
 @dataclass(frozen=True)
@@ -51,6 +61,17 @@ class RoomsEnvConfig:
                                       "(`option_horizon + 1` steps, Q6).", gt=0, le=MAX_HORIZON)
     gamma: float = setting(0.99, "Discount of the ADP, the evaluation return and the ARS objective's bonus.",
                            gt=0, lt=1)
+    engine: str = setting("compiled", "Option rollouts of tanh-MLP policies (ARS): one compiled kernel (numba), "
+                                      "or numpy (the reference arithmetic; actions may differ in the last bits).",
+                          choices=ENGINES)
+
+
+@dataclass(frozen=True)
+class RoomsEnvironment:
+    """A rooms task's environment: the layout, and the engine that runs its option rollouts."""
+
+    layout: Layout
+    engine: str = "compiled"
 
 
 @dataclass(frozen=True)
@@ -69,6 +90,7 @@ class RoomsProblem(Problem):
         super().__init__(spec)
         self.layout = Layout.from_dict({k: v for k, v in spec["layout"].items() if k != "name"})
         self.geometry = RoomsGeometry(self.layout)
+        self.engine = spec.get("engine", "numpy")  # specs without one predate the compiled engine
 
     def initial_starts(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:
         return self.regions.sample_centre(region, n, rng)
@@ -83,6 +105,12 @@ class RoomsProblem(Problem):
         ``option_horizon + 1`` moves (the reference's counter, Q6). ``include_final`` also counts the
         final state in ``closest`` (the reference does not, Q7)."""
         geometry, regions = self.geometry, self.regions
+        mlp: TanhMLP | None = getattr(actor, "mlp", None)
+        if self.engine == "compiled" and mlp is not None:
+            from avi_orch.families import rooms_kernels  # numba compiles (or loads its cache) on first use
+
+            return OptionRollouts(*rooms_kernels.option_rollouts(
+                geometry, regions, mlp, source, target, starts, self.option_horizon + 1, keep_visited, include_final))
         target_centre = regions.centres[target]
         b = len(starts)
         s = starts.astype(float, copy=True)
@@ -176,7 +204,7 @@ class RoomsFamily(Family):
 
     def parse(self, raw: dict[str, Any]) -> EnvSection:
         env = dict(check_keys(raw.get("env", {}), "env.", {"kind", "layout", "horizon", "gamma",
-                                                           "option_horizon"}))
+                                                           "option_horizon", "engine"}))
         layout = _layout(env.pop("layout", "nine-rooms"))
         numbers = build(RoomsEnvConfig, env, "env.")
         region_spec = check_keys(raw.get("regions", {}), "regions.", {"kind", "initial", "goal", "centre_side",
@@ -194,11 +222,15 @@ class RoomsFamily(Family):
                            region_kind, layout, regions)
         except RegionError as exc:
             raise ConfigError(f"edges: {exc}") from None
-        return EnvSection(layout, regions, edges, numbers.horizon, numbers.option_horizon, float(numbers.gamma))
+        return EnvSection(RoomsEnvironment(layout, numbers.engine), regions, edges, numbers.horizon,
+                          numbers.option_horizon, float(numbers.gamma))
 
     def problem_spec(self, task: Task) -> dict[str, Any]:
-        return {
-            "layout": task.env.to_dict() | {"name": None},  # the layout's name is a label, not identity
+        env: RoomsEnvironment = task.env
+        # the numpy engine computes what every key before the compiled engine computed: same identity
+        engine = {} if env.engine == "numpy" else {"engine": env.engine}
+        return engine | {
+            "layout": env.layout.to_dict() | {"name": None},  # the layout's name is a label, not identity
             "regions": task.regions.to_list(),
             "initial": task.initial,
             "goal": task.goal,

@@ -9,8 +9,10 @@ from matplotlib.patches import Rectangle
 from avi_orch.envs.layouts import Layout
 
 
-def draw_background(ax: Any, layout: Layout) -> tuple[tuple[float, float], tuple[float, float]]:
-    """Draw the layout on ``ax``; returns the (x, y) limits of the map."""
+def draw_background(ax: Any, env: Any) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Draw the task's layout (``env``: a ``RoomsEnvironment`` or a ``Layout``) on ``ax``; returns the (x, y)
+    limits of the map."""
+    layout: Layout = getattr(env, "layout", env)
     h, w = layout.extent
     ax.add_patch(Rectangle((0, 0), h, w, color="0.35"))
     p, r = layout.partition, layout.room_size

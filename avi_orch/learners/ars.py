@@ -29,9 +29,10 @@ import pandas as pd
 import torch
 
 from avi_orch.config import setting
-from avi_orch.families.base import Actor, OptionRollouts, Problem, StartSampler
-from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
+from avi_orch.families.base import Actor, OptionRollouts, Problem, StartSampler, TanhMLP
+from avi_orch.learners.base import Learner, StopRule, TrainJob, TrainOutput, load_checkpoint, save_atomically
 from avi_orch.learners.policy import MLPPolicy
+from avi_orch.learners.sampling import standard_normal
 
 
 @dataclass(frozen=True)
@@ -122,6 +123,12 @@ class PerturbedPolicies:
     def __init__(self, policy: MLPPolicy, thetas: np.ndarray) -> None:
         self.policy, self.thetas = policy, thetas
 
+    @property
+    def mlp(self) -> TanhMLP:
+        """The same policies as plain arrays, for families that run them in compiled rollouts."""
+        p = self.policy
+        return TanhMLP(p.sizes, self.thetas, p.obs_mean, p.obs_std, p.action_scale)
+
     def __call__(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         thetas = self.thetas if rows is None or len(self.thetas) == 1 else self.thetas[rows]
         return self.policy.forward(thetas, obs)
@@ -137,8 +144,10 @@ def train_ars(
     rng: np.random.Generator,
     progress: ARSProgress | None = None,
     on_iteration: Any = None,
+    stop: StopRule | None = None,
 ) -> tuple[MLPPolicy, ARSProgress]:
-    """Continue training ``policy`` on edge source → target for ``config.iterations`` iterations.
+    """Continue training ``policy`` on edge source → target for ``config.iterations`` iterations, or
+    until ``stop`` is reached (checked after each iteration over the last iterations' rollouts).
 
     With ``progress`` (restored from a checkpoint together with ``rng``'s state) training resumes at
     that iteration. ``on_iteration(policy, progress)`` runs after every iteration (checkpoints, reports).
@@ -150,9 +159,14 @@ def train_ars(
     if progress.trace is None:
         progress.trace = {k: np.zeros((config.iterations, 2 * n), dtype) for k, dtype in TRACED.items()}
     stats = progress.stats
-    while progress.iteration < config.iterations:
-        delta = rng.standard_normal((n, policy.dim))
-        thetas = np.concatenate([policy.theta + config.noise * delta, policy.theta - config.noise * delta])
+    # buffers reused by every iteration (fresh ones of this size cost page faults); same values as
+    # ``theta ± noise * rng.standard_normal((n, D))``
+    delta, scaled, thetas = np.empty((n, policy.dim)), np.empty((n, policy.dim)), np.empty((2 * n, policy.dim))
+    while progress.iteration < config.iterations and not _stopped(stop, progress):
+        standard_normal(rng, delta)
+        np.multiply(config.noise, delta, out=scaled)
+        np.add(policy.theta, scaled, out=thetas[:n])
+        np.subtract(policy.theta, scaled, out=thetas[n:])
         starts = sample_starts(n, rng) if config.paired_starts else sample_starts(2 * n, rng)
         if config.paired_starts:
             starts = np.concatenate([starts, starts])
@@ -176,6 +190,13 @@ def train_ars(
     return policy, progress
 
 
+def _stopped(stop: StopRule | None, progress: ARSProgress) -> bool:
+    if stop is None or progress.trace is None:
+        return False
+    recent = progress.trace["success"][:progress.iteration]
+    return stop.reached(recent.reshape(-1))
+
+
 class ARS(Learner):
     """ARS options (facts §3.3): a tanh MLP per edge, its parameters carried from round to round.
 
@@ -185,6 +206,7 @@ class ARS(Learner):
     """
 
     name = "ars"
+    budget = "iterations"
     config = ARSConfig
 
     def train(self, job: TrainJob) -> TrainOutput:
@@ -210,8 +232,9 @@ class ARS(Learner):
                                 "success": float(prog.trace["success"][prog.iteration - 1].mean())}, saved)
 
         policy, progress = train_ars(policy, cfg, problem, job.source, job.target, job.starts, rng, progress,
-                                     on_iteration)
-        meta: dict[str, Any] = {"samples": progress.samples}
+                                     on_iteration, job.stop)
+        meta: dict[str, Any] = {"samples": progress.samples, "used": progress.iteration,
+                                "stopped_early": progress.iteration < cfg.iterations}
         if resumed_from is not None:
             meta["resumed_from_iteration"] = resumed_from
         return TrainOutput(policy.state_dict(), meta, statistics(progress))

@@ -22,6 +22,25 @@ import torch
 from avi_orch.families.base import Actor, Problem, StartSampler
 
 
+@dataclass(frozen=True)
+class StopRule:
+    """Adaptive budgets (``avi.stop_success``): end an option's round once the success rate of its last
+    ``window`` training rollouts (ARS: the perturbed rollouts of its last iterations; TD3: episodes) is
+    at least ``success``. ``prior`` is the success of its estimation rollouts from D in the previous
+    round (None in round 1); below ``success`` the option trains its whole budget."""
+
+    success: float
+    window: int
+    prior: float | None = None
+
+    def allows_stop(self) -> bool:
+        return self.prior is None or self.prior >= self.success
+
+    def reached(self, recent: np.ndarray) -> bool:
+        """Whether the success flags of the recent rollouts (newest last) meet the rule."""
+        return self.allows_stop() and len(recent) >= self.window and float(recent[-self.window:].mean()) >= self.success
+
+
 @dataclass
 class TrainJob:
     """One edge's training for one round, as a learner sees it."""
@@ -40,6 +59,7 @@ class TrainJob:
     # progress for the coordinator: report(make_record, now) writes make_record() at most once a second
     # (always when ``now``); the record is only built when it is written, so calling it is cheap
     report: Callable[[Callable[[], dict[str, Any]], bool], None] = lambda make_record, now=False: None
+    stop: StopRule | None = None  # adaptive budgets; None: train the whole budget (the paper)
 
     def checkpoint_files(self, *suffixes: str) -> list[Path]:
         assert self.checkpoint is not None
@@ -58,6 +78,7 @@ class Learner(ABC):
     """An option learner. Register one in ``avi_orch.learners``."""
 
     name: ClassVar[str]
+    budget: ClassVar[str]  # the config field that is a round's budget (ARS: "iterations", TD3: "steps")
     config: ClassVar[type]  # the ``[learner]`` table's schema (see ``avi_orch.config``)
     carried: ClassVar[tuple[str, ...]] = ()  # companion kinds handed from round to round
     prunable: ClassVar[tuple[str, ...]] = ()  # companions ``gc --replays`` may prune once superseded

@@ -40,7 +40,7 @@ from torch import nn
 from avi_orch.config import setting
 from avi_orch.families.base import Actor as PolicyActor
 from avi_orch.families.base import EdgeMDP, Problem, StartSampler
-from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
+from avi_orch.learners.base import Learner, StopRule, TrainJob, TrainOutput, load_checkpoint, save_atomically
 
 
 @dataclass(frozen=True)
@@ -247,16 +247,18 @@ class TD3Progress:
 
 
 def train_td3(agent: TD3, env: EdgeMDP, sample_starts: StartSampler, progress: TD3Progress, warmup: int,
-              total: int, on_episode: Callable[[TD3Progress], None] | None = None) -> TD3Progress:
+              total: int, on_episode: Callable[[TD3Progress], None] | None = None,
+              stop: StopRule | None = None) -> TD3Progress:
     """Run whole episodes of the edge MDP until ``total`` counted steps, one update per counted step.
 
     The first ``warmup`` steps (first round only) fill the buffer with the noisy initial policy and
     are neither trained on nor counted; every ``train_every`` counted steps get one update (1: the
     code). ``on_episode`` is called after every episode (checkpoints, progress reports); the loop
-    only stops between episodes, so a checkpoint there resumes exactly.
+    only stops between episodes, so a checkpoint there resumes exactly. With ``stop``, the loop also
+    ends (after the warm-up) once the last episodes meet the rule.
     """
     cfg, rng = agent.config, agent.rng
-    while progress.warmup_done < warmup or progress.steps < total:
+    while progress.warmup_done < warmup or (progress.steps < total and not _stopped(stop, progress)):
         state = env.reset(sample_starts(1, rng), rng)
         obs = env.observe(state, 0)[0]
         success, ret, length, losses = False, 0.0, 0, []
@@ -292,6 +294,12 @@ def train_td3(agent: TD3, env: EdgeMDP, sample_starts: StartSampler, progress: T
     return progress
 
 
+def _stopped(stop: StopRule | None, progress: TD3Progress) -> bool:
+    if stop is None:
+        return False
+    return stop.reached(np.array([h["success"] for h in progress.history[-stop.window:]]))
+
+
 def _means(losses: list[dict[str, float]]) -> dict[str, float]:
     keys = ("critic_loss", "actor_loss", "q")
     return {k: float(np.mean([x[k] for x in losses if k in x])) if losses else float("nan") for k in keys}
@@ -304,6 +312,7 @@ class TD3Learner(Learner):
     ``checkpoint_steps`` counted steps."""
 
     name = "td3"
+    budget = "steps"
     config = TD3Config
     carried = ("replay",)
     prunable = ("replay",)
@@ -332,8 +341,10 @@ class TD3Learner(Learner):
             job.report(lambda: {"unit": "steps", "done": p.steps, "total": cfg.steps, "episodes": p.episodes,
                                 "success": p.recent_success}, saved)
 
-        train_td3(agent, env, job.starts, progress, cfg.warmup if first_round else 0, cfg.steps, on_episode)
-        meta: dict[str, Any] = {"samples": progress.steps, "episodes": progress.episodes,
+        train_td3(agent, env, job.starts, progress, cfg.warmup if first_round else 0, cfg.steps, on_episode,
+                  job.stop)
+        meta: dict[str, Any] = {"samples": progress.steps, "used": progress.steps,
+                                "stopped_early": progress.steps < cfg.steps, "episodes": progress.episodes,
                                 "recent_success": progress.recent_success, "warmup": progress.warmup_done,
                                 "buffer": len(agent.buffer), "train_steps": agent.train_steps}
         if resumed_from is not None:

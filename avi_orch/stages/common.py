@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -82,10 +83,33 @@ def load(root: str, ref: ArtifactRef | None) -> Any:
     return None if ref is None else read_payload(root, ref)
 
 
+# This process's recent option states by store key: estimate, collect and evaluate read all options of
+# a round, which a worker has mostly just trained or read (a store key names one content, always).
+_OPTIONS: OrderedDict[str, dict[str, Any]] = OrderedDict()
+OPTIONS_KEPT = 128
+
+
+def remember_option(key: str, state: dict[str, Any]) -> None:
+    _OPTIONS[key] = state
+    _OPTIONS.move_to_end(key)
+    while len(_OPTIONS) > OPTIONS_KEPT:
+        _OPTIONS.popitem(last=False)
+
+
+def option_state(root: str, ref: ArtifactRef) -> dict[str, Any]:
+    """An option's learner state, read (checksum verified) only when this process has not seen it."""
+    state = _OPTIONS.get(ref.key)
+    if state is None:
+        state = load(root, ref)
+    remember_option(ref.key, state)
+    return state
+
+
 def actors(spec: JobSpec, problem: Problem) -> list[Actor]:
-    """The options (one per edge, in option order) of the job's ``policies`` input."""
+    """The options (one per edge, in option order) of the job's ``policies`` input. Learners build
+    actors without changing the state they are given, so states are shared through the cache."""
     learner = learner_of(spec)
-    return [learner.actor(load(spec.root, ref), problem) for ref in spec.inputs["policies"]]
+    return [learner.actor(option_state(spec.root, ref), problem) for ref in spec.inputs["policies"]]
 
 
 def state_columns(distribution: pd.DataFrame) -> list[str]:

@@ -1,7 +1,8 @@
 """Stage ``estimate``: the ADP from rollouts of every option started in D.
 
 A-AVI (facts §4.3): 2n rollouts per option, the first n estimate R, the next n the discounted
-successor probabilities P. R-AVI (facts §5.1, ``method = "bounds"``): per option, the min and max
+successor probabilities P; with ``shared_rollouts`` one set of n rollouts estimates both. R-AVI
+(facts §5.1, ``method = "bounds"``): per option, the min and max
 over ``bound_states`` start states of R and P, each from ``bound_rollouts`` rollouts.
 """
 
@@ -10,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from avi_orch.families.base import OptionRollouts, Problem
-from avi_orch.planning import ADP
+from avi_orch.planning import ADP, long_format
 from avi_orch.ravi import ADPBounds, bounds_from_samples
 from avi_orch.regions import NONE
 from avi_orch.stages.common import JobSpec, StageOutput, actors, problem_of, start_states
@@ -24,6 +25,7 @@ def run(spec: JobSpec) -> StageOutput:
     starts = start_states(spec, problem)
     bounds = cfg.get("method") == "bounds"
     adp = ADPBounds.empty(problem.edges) if bounds else ADP.empty(problem.edges)
+    success = np.zeros(len(problem.options))  # A-AVI: each option's success rate in its P rollouts
     samples = 0
     for o, (q, _, t) in enumerate(problem.options):
         if bounds:
@@ -33,10 +35,14 @@ def run(spec: JobSpec) -> StageOutput:
             record_bounds(adp, o, ro, m, n, problem)
         else:
             n = cfg["estimate_rollouts"]
-            ro = problem.option_rollouts(q, t, options[o], starts.sampler(q)(2 * n, rng), rng)
-            record_estimate(adp, o, ro, n, problem)
+            shared = cfg.get("shared_rollouts", False)
+            ro = problem.option_rollouts(q, t, options[o], starts.sampler(q)(n if shared else 2 * n, rng), rng)
+            record_estimate(adp, o, ro, n, problem, shared)
+            success[o] = np.mean(ro.final_region[:n] == t) if shared else np.mean(ro.final_region[n:] == t)
         samples += ro.total_steps
-    df = adp.to_frame(problem.regions.names)
+    names = problem.regions.names
+    df = adp.to_frame(names) if bounds else long_format(adp, names, adp.P, {"probability": adp.P, "reward": adp.R,
+                                                                             "success": success})
     df.insert(0, "iteration", spec.round)
     return StageOutput(df, {"samples": samples})
 
@@ -51,10 +57,12 @@ def _rewards(ro: OptionRollouts, problem: Problem) -> np.ndarray:
     return np.where(ro.final_region == problem.regions.goal, problem.gamma ** (ro.steps - 1), 0.0)
 
 
-def record_estimate(adp: ADP, o: int, ro: OptionRollouts, n: int, problem: Problem) -> None:
-    """Option o's row of the ADP from 2n rollouts: the first n estimate R, the next n P (facts §4.3)."""
+def record_estimate(adp: ADP, o: int, ro: OptionRollouts, n: int, problem: Problem, shared: bool = False) -> None:
+    """Option o's row of the ADP from 2n rollouts: the first n estimate R, the next n P (facts §4.3);
+    ``shared``: the same n rollouts estimate both."""
+    p_part = slice(0, n) if shared else slice(n, 2 * n)
     adp.R[o] = _rewards(ro, problem)[:n].mean()
-    np.add.at(adp.P[o], _successors(ro, problem)[n:], problem.gamma ** ro.steps[n:] / n)
+    np.add.at(adp.P[o], _successors(ro, problem)[p_part], problem.gamma ** ro.steps[p_part] / n)
 
 
 def record_bounds(bounds: ADPBounds, o: int, ro: OptionRollouts, m: int, n: int, problem: Problem) -> None:

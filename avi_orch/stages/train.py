@@ -7,8 +7,17 @@ and returns its training statistics, stored beside the option as the ``training`
 
 from __future__ import annotations
 
-from avi_orch.learners.base import TrainJob
-from avi_orch.stages.common import JobSpec, StageOutput, learner_of, load, problem_of, progress_reporter, start_states
+from avi_orch.learners.base import StopRule, TrainJob
+from avi_orch.stages.common import (
+    JobSpec,
+    StageOutput,
+    learner_of,
+    load,
+    problem_of,
+    progress_reporter,
+    remember_option,
+    start_states,
+)
 
 
 def run(spec: JobSpec) -> StageOutput:
@@ -17,9 +26,11 @@ def run(spec: JobSpec) -> StageOutput:
     learner = learner_of(spec)
     q, t = cfg["source"], cfg["target"]
     carried = {kind: load(spec.root, spec.inputs[kind]) for kind in learner.carried if spec.inputs.get(kind)}
+    stop = StopRule(**cfg["stop"]) if cfg.get("stop") else None  # adaptive budgets (avi.stop_success)
     job = TrainJob(problem, q, t, learner.config_from(cfg["learner"]), start_states(spec, problem).sampler(q),
                    spec.seed, load(spec.root, spec.inputs.get("policy")), carried, spec.checkpoint,
-                   spec.checkpoint_every, spec.checkpoint_steps, progress_reporter(spec))
+                   spec.checkpoint_every, spec.checkpoint_steps, progress_reporter(spec), stop)
     out = learner.train(job)
+    remember_option(spec.key, out.state)  # this round's estimate or collect may run in this process
     stats = out.stats.assign(edge=spec.edge, round=spec.round)
     return StageOutput(out.state, out.meta, {**out.carried, "training": stats})

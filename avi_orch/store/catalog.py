@@ -27,9 +27,11 @@ failure inside a ``Store`` method comes out as one ``StoreError`` that names the
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import functools
+import io
 import json
 import os
 import shutil
@@ -44,6 +46,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from avi_orch.config import NAME_PATTERN
+from avi_orch.store.objects import (
+    CoordinatorLease,
+    Objects,
+    default_catalog,
+    lease_for,
+    local_path,
+    open_objects,
+)
 from avi_orch.store.payloads import (
     FORMATS,
     NO_SPACE,
@@ -54,11 +64,8 @@ from avi_orch.store.payloads import (
     is_disk_full,
     manifest_path,
     payload_path,
-    read_payload,
-    sha256_of,
-    write_file,
-    write_json,
 )
+from avi_orch.store.payloads import write_json as write_json_local
 
 PRUNED = "pruned"  # the format of a catalog row whose payload was pruned (``gc --replays``)
 
@@ -82,7 +89,7 @@ RUN_COLUMNS = ("name", "task_name", "task_hash", "seed", "task", "created", "sta
 REF_COLUMNS = ("run", "key", "stage", "edge", "round", "wall_seconds")
 
 
-def rebuild_hint(root: Path) -> str:
+def rebuild_hint(root: Path | str) -> str:
     return f"run 'avi-orch fsck --store {root} --rebuild' to rebuild the catalog from the payloads"
 
 
@@ -148,14 +155,43 @@ def _guarded(method: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
-def manifested_runs(root: Path) -> set[str]:
+def manifested_runs(root: Path | Objects) -> set[str]:
     """The runs whose manifest (``run.json``) is in the store."""
+    if isinstance(root, Objects):
+        return {rel.split("/")[1] for rel in root.list("runs/*/run.json")}
     return {p.parent.name for p in (root / "runs").glob("*/run.json")}
 
 
-def any_object(root: Path) -> bool:
-    """Whether any payload or manifest is under ``objects/`` (cheap: stops at the first)."""
+def any_object(root: Path | Objects) -> bool:
+    """Whether any payload or manifest is under ``objects/`` (cheap on a folder: stops at the first)."""
+    if isinstance(root, Objects):
+        return bool(root.list("objects/*/*/*"))
     return next((root / "objects").glob("*/*/*"), None) is not None
+
+
+NETWORK_FILESYSTEMS = ("nfs", "nfs4", "cifs", "smb3", "smbfs", "fuse.sshfs", "lustre", "gpfs", "ceph", "fuse.ceph",
+                       "glusterfs", "fuse.glusterfs", "9p", "afs", "beegfs", "fuse.s3fs", "fuse.gcsfuse")
+
+
+def filesystem_type(path: Path, mountinfo: str | None = None) -> str:
+    """The type of the filesystem ``path`` is on (from /proc/self/mountinfo; '' where unknown)."""
+    if mountinfo is None:
+        try:
+            mountinfo = Path("/proc/self/mountinfo").read_text()
+        except OSError:
+            return ""
+    best, kind = "", ""
+    target = str(path.resolve())
+    for line in mountinfo.splitlines():
+        fields = line.split()
+        if " - " not in line or len(fields) < 5:
+            continue
+        mount = fields[4].replace("\\040", " ")
+        after = line.split(" - ", 1)[1].split()
+        inside = target == mount or target.startswith(mount.rstrip("/") + "/")
+        if after and inside and len(mount) >= len(best):
+            best, kind = mount, after[0]
+    return kind
 
 
 def stale_tmp(root: Path) -> list[Path]:
@@ -192,12 +228,46 @@ def lock_held(path: Path) -> bool:
     return False
 
 
-class Store:
-    """An artifact store rooted at a folder. ``open_store(path)`` is the public entry point."""
+def catalog_identity(catalog_dir: Path, objects: Objects) -> str:
+    """A remote store's catalog folder names its store and has an id (``store.json``): a folder made for
+    another store is refused, and the coordinator lease tells catalogs apart by the id."""
+    path = catalog_dir / "store.json"
+    try:
+        info = json.loads(path.read_text())
+    except FileNotFoundError:
+        info = {"store": objects.url, "catalog_id": os.urandom(16).hex()}
+        (catalog_dir / "tmp").mkdir(parents=True, exist_ok=True)
+        write_json_local(catalog_dir, path, info)
+    except ValueError:
+        raise StoreError(f"{path} is damaged; remove the catalog folder {catalog_dir} and "
+                         f"{rebuild_hint(objects.url)}") from None
+    if info.get("store") != objects.url:
+        raise StoreError(f"the catalog folder {catalog_dir} belongs to the store {info.get('store')}, not "
+                         f"{objects.url}; pass another --catalog")
+    return str(info["catalog_id"])
 
-    def __init__(self, root: str | Path, create: bool = True) -> None:
-        self.root = Path(root)
+
+class Store:
+    """An artifact store. ``open_store(path)`` is the public entry point.
+
+    ``location`` is a folder (a local disk or a shared mount: the catalog lives in it) or an fsspec URL
+    such as ``s3://bucket/prefix`` (payloads and manifests there; the catalog in the local folder
+    ``catalog``, by default one per URL in the user's cache). ``root`` is always the local folder
+    of the catalog, the locks, the job scratch (checkpoints, progress) and the temporary files.
+    """
+
+    def __init__(self, root: str | Path, create: bool = True, catalog: str | Path | None = None) -> None:
         self._db: sqlite3.Connection | None = None
+        self._lease: CoordinatorLease | None = None
+        self.objects: Objects = open_objects(root)
+        self.location = self.objects.url  # how messages name the store (what to pass as --store)
+        if self.objects.remote:
+            self.root = Path(catalog) if catalog is not None else default_catalog(self.objects.url)
+        elif catalog is not None:
+            raise StoreError(f"--catalog {catalog}: only a store URL keeps its catalog apart; a folder store keeps "
+                             "it inside (leave --catalog out)")
+        else:
+            self.root = local_path(root)
         try:
             self._open(create)
         except BaseException:
@@ -206,25 +276,35 @@ class Store:
 
     def _open(self, create: bool) -> None:
         catalog = self.root / "catalog.sqlite"
+        remote = self.objects.remote
         above = next((p for p in (self.root, *self.root.parents) if p.exists()), None)
         if above is not None and not above.is_dir():
             what = "is not a folder" if above == self.root else f"cannot be made: {above} is a file"
+            if remote:
+                raise StoreError(f"the catalog folder {self.root} {what}; pass a folder with --catalog")
             raise StoreError(f"the store {self.root} {what}; pass a folder (new or existing) with --store")
+        held = self.objects if remote else self.root
         if not catalog.exists():
-            if any_object(self.root) or manifested_runs(self.root):
-                raise StoreError(f"the catalog {catalog} is missing, but {self.root / 'objects'} holds payloads; "
-                                 + rebuild_hint(self.root))
+            if any_object(held) or manifested_runs(held):
+                raise StoreError(f"the catalog {catalog} is missing, but {self.location}/objects holds payloads; "
+                                 + rebuild_hint(self.location))
             if not create:
-                raise StoreError(f"no avi-orch store at {self.root} (expected {catalog})")
+                raise StoreError(f"no avi-orch store at {self.location} (expected {catalog})")
         elif not catalog.is_file():
-            raise StoreError(f"the catalog {catalog} is not a file; {rebuild_hint(self.root)}")
-        for sub in ("objects", "runs", "tmp", "quarantine", "checkpoints"):
+            raise StoreError(f"the catalog {catalog} is not a file; {rebuild_hint(self.location)}")
+        for sub in ("runs", "tmp", "checkpoints") if remote else ("objects", "runs", "tmp", "quarantine",
+                                                                  "checkpoints"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
+        if remote:
+            self.catalog_id = self._catalog_identity()
+        # WAL is not safe on a network filesystem (a shared mount): there the rollback journal, whose
+        # locks NFS does carry; a remote store's catalog is on the local disk
+        journal = "DELETE" if not remote and filesystem_type(self.root) in NETWORK_FILESYSTEMS else "WAL"
         self._db = sqlite3.connect(catalog, timeout=60, isolation_level=None)
         for attempt in range(50):  # switching a new database to WAL can be refused while another opens it
             try:
                 self._refuse_lost_catalog()
-                self.db.execute("PRAGMA journal_mode=WAL")
+                self.db.execute(f"PRAGMA journal_mode={journal}")
                 self.db.executescript(_SCHEMA)
                 break
             except sqlite3.OperationalError as exc:
@@ -232,23 +312,37 @@ class Store:
                     raise
                 time.sleep(0.1)
 
+    def _catalog_identity(self) -> str:
+        return catalog_identity(self.root, self.objects)
+
+    def lease(self, adopt: bool = False) -> Any:
+        """Held while this process writes the store: nothing for a folder store (its locks are flocks in
+        it), the coordinator lease for a remote one (``CoordinatorLease``)."""
+        if not self.objects.remote:
+            return contextlib.nullcontext()
+        if self._lease is None:
+            self._lease = lease_for(self.objects, self.root, self.catalog_id)
+        return self._lease.held(adopt)
+
     def _refuse_lost_catalog(self) -> None:
         """A catalog that is empty while payloads lie in ``objects/``, or that forgets runs whose manifests
         are there, was replaced or lost its -wal file: opening it would silently show an empty (or a
         shorter) store, so point at the rebuild."""
-        on_disk = manifested_runs(self.root)  # first: a run's row is inserted before its manifest is written
+        held = self.objects if self.objects.remote else self.root
+        on_disk = manifested_runs(held)  # first: a run's row is inserted before its manifest is written
         tables = {row[0] for row in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
         known = {row[0] for row in self.db.execute("SELECT name FROM runs")} if "runs" in tables else set()
         artifacts = "artifacts" in tables and self.db.execute("SELECT EXISTS(SELECT 1 FROM artifacts)").fetchone()[0]
         catalog = self.root / "catalog.sqlite"
-        if not known and not artifacts and (on_disk or any_object(self.root)):
-            raise StoreError(f"the catalog {catalog} is empty, but {self.root / 'objects'} holds payloads (the "
-                             f"catalog was replaced, or lost its -wal file); {rebuild_hint(self.root)}")
+        if not known and not artifacts and (on_disk or any_object(held)):
+            raise StoreError(f"the catalog {catalog} is empty, but {self.location}/objects holds payloads (the "
+                             f"catalog was replaced, or lost its -wal file); {rebuild_hint(self.location)}")
         if on_disk - known:
             lost = sorted(on_disk - known)
+            why = "written from another catalog" if self.objects.remote else "catalog writes lost, e.g. its -wal file"
             raise StoreError(f"the catalog {catalog} has lost run(s) {', '.join(lost[:5])}"
-                             f"{' ...' if len(lost) > 5 else ''} that the store holds (catalog writes lost, e.g. "
-                             f"its -wal file); {rebuild_hint(self.root)}")
+                             f"{' ...' if len(lost) > 5 else ''} that the store holds ({why}); "
+                             f"{rebuild_hint(self.location)}")
 
     @property
     def db(self) -> sqlite3.Connection:
@@ -271,20 +365,31 @@ class Store:
 
     def commit(self, ref: ArtifactRef, parents: Iterable[str], config: dict[str, Any], meta: dict[str, Any]) -> None:
         """Index a written payload: its manifest first (what a rebuild reads), then its catalog row."""
+        if self._lease is not None and self._lease.lost:
+            raise StoreError(self._lease.lost)
         row = (ref.key, ref.kind, ref.format, ref.path, ref.sha256, ref.bytes, time.time(),
                json.dumps(sorted(set(parents))), json.dumps(config, sort_keys=True, default=str),
                json.dumps(meta, sort_keys=True))
         self._write_manifest(row)
         self.db.execute("INSERT OR REPLACE INTO artifacts VALUES (?,?,?,?,?,?,?,?,?,?)", row)
 
+    def written(self, ref: ArtifactRef) -> str:
+        """'' when a payload a worker wrote may be committed, else what is wrong. A remote object is
+        verified (size and SHA-256) first: its catalog entry is the commit. A local payload was renamed
+        into place whole."""
+        if not self.objects.remote:
+            return ""
+        return "" if self.objects.intact(ref) else (f"{ref.kind} {ref.key} in {self.location} does not match the "
+                                                    "size and checksum its worker reported")
+
     def _write_manifest(self, row: tuple[Any, ...] | sqlite3.Row) -> None:
         manifest = dict(zip(ARTIFACT_COLUMNS, row, strict=True))
         for column in JSON_COLUMNS:
             manifest[column] = json.loads(manifest[column])
-        write_json(self.root, self.root / manifest_path(manifest["kind"], manifest["key"]), manifest)
+        self.objects.write_json(manifest_path(manifest["kind"], manifest["key"]), manifest)
 
     def _drop_manifest(self, ref: ArtifactRef) -> None:
-        (self.root / manifest_path(ref.kind, ref.key)).unlink(missing_ok=True)
+        self.objects.remove(manifest_path(ref.kind, ref.key))
 
     def ref(self, key: str) -> ArtifactRef | None:
         row = self.db.execute("SELECT key, kind, format, path, sha256, bytes FROM artifacts WHERE key=?",
@@ -316,15 +421,14 @@ class Store:
 
     def intact(self, ref: ArtifactRef) -> bool:
         """Whether the payload exists and matches its size and checksum (changes nothing)."""
-        path = payload_path(self.root, ref)
-        return path.exists() and path.stat().st_size == ref.bytes and sha256_of(path) == ref.sha256
+        return self.objects.intact(ref)
 
     def quarantine(self, ref: ArtifactRef) -> None:
         """Move a damaged payload aside and forget it (its manifest goes: a rebuild must not bring it back)."""
-        path = payload_path(self.root, ref)
+        payload_path(self.root, ref)  # a damaged row names no path to follow
         self._drop_manifest(ref)
-        if path.exists():
-            shutil.move(str(path), self.root / "quarantine" / f"{ref.key}.{int(time.time())}{FORMATS[ref.format]}")
+        if self.objects.exists(ref.path):
+            self.objects.move(ref.path, f"quarantine/{ref.key}.{int(time.time())}{FORMATS[ref.format]}")
         self.db.execute("DELETE FROM artifacts WHERE key=?", (ref.key,))
 
     def read(self, key: str) -> pd.DataFrame | dict[str, Any]:
@@ -333,7 +437,7 @@ class Store:
             raise StoreError(f"no artifact with key {key} in the catalog (a damaged one is quarantined and "
                              "forgotten); 'avi-orch resume RUN' recomputes what a run is missing")
         try:
-            return read_payload(self.root, ref)
+            return self.objects.read_payload(ref)
         except ChecksumError:
             self.quarantine(ref)
             raise
@@ -369,12 +473,13 @@ class Store:
         self.db.execute("INSERT INTO runs VALUES (?,?,?,?,?,?,?,?)",
                         (name, task_name, task_hash, seed, task_toml, time.time(), "running", options_from))
         (run_dir / "jobs").mkdir(parents=True, exist_ok=True)
-        write_file(self.root, run_dir / "task.toml", task_toml.encode())
+        self.objects.write(f"runs/{name}/task.toml", task_toml.encode())
         self._write_run_manifest(name)
 
     def update_run_task(self, name: str, task_hash: str, seed: int, task_toml: str) -> None:
         self.db.execute("UPDATE runs SET task_hash=?, seed=?, task=? WHERE name=?", (task_hash, seed, task_toml, name))
-        write_file(self.root, self.run_dir(name) / "task.toml", task_toml.encode())
+        self.run_dir(name)
+        self.objects.write(f"runs/{name}/task.toml", task_toml.encode())
         self._write_run_manifest(name)
 
     def set_status(self, name: str, status: str) -> None:
@@ -388,7 +493,8 @@ class Store:
         row = cur.fetchone()
         if row is not None:  # the task text is task.toml beside it
             info = {c[0]: v for c, v in zip(cur.description, row, strict=True) if c[0] != "task"}
-            write_json(self.root, self.run_dir(name) / "run.json", info)
+            self.run_dir(name)
+            self.objects.write_json(f"runs/{name}/run.json", info)
 
     def add_ref(self, run: str, key: str, stage: str, edge: str, round_: int, wall_seconds: float) -> None:
         """Record that ``run`` used ``key``; a ref that already points at the same key keeps its wall
@@ -399,10 +505,8 @@ class Store:
         if old is not None and old[0] == key:
             return
         line = json.dumps(dict(zip(REF_COLUMNS, (run, key, stage, edge, round_, wall_seconds), strict=True)))
-        run_dir = self.run_dir(run)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        with open(run_dir / "refs.jsonl", "a") as f:  # one write per line: no interleaving
-            f.write(line + "\n")
+        self.run_dir(run).mkdir(parents=True, exist_ok=True)
+        self.objects.append(f"runs/{run}/refs.jsonl", line + "\n")
         self.db.execute("INSERT INTO refs VALUES (?,?,?,?,?,?) ON CONFLICT (run, stage, edge, round) DO UPDATE "
                         "SET key = excluded.key, wall_seconds = excluded.wall_seconds WHERE refs.key != excluded.key",
                         (run, key, stage, edge, round_, wall_seconds))
@@ -422,8 +526,13 @@ class Store:
     def log_job(self, run: str, record: dict[str, Any]) -> None:
         """Append one execution attempt to the run's job log (one Parquet file, atomically)."""
         jobs = self.run_dir(run) / "jobs"
-        jobs.mkdir(parents=True, exist_ok=True)
         name = f"{time.time_ns()}-{record['kind']}-{record['key'][:12]}-a{record['attempt']}.parquet"
+        if self.objects.remote:  # beside the run's manifests, so a rebuilt catalog keeps the log
+            buffer = io.BytesIO()
+            pq.write_table(pa.Table.from_pylist([record]), buffer)
+            self.objects.write(f"runs/{run}/jobs/{name}", buffer.getvalue())
+            return
+        jobs.mkdir(parents=True, exist_ok=True)
         tmp = self.root / "tmp" / f"jobs.{os.getpid()}.{name}"
         try:
             pq.write_table(pa.Table.from_pylist([record]), tmp)
@@ -459,11 +568,11 @@ class Store:
         for key in keys:
             ref = self.ref(key)
             if ref is not None and ref.format != PRUNED:
-                path = payload_path(self.root, ref)
+                payload_path(self.root, ref)
                 row = self.db.execute(f"SELECT {', '.join(ARTIFACT_COLUMNS)} FROM artifacts WHERE key=?",
                                       (key,)).fetchone()
                 self._write_manifest((*row[:2], PRUNED, *row[3:5], 0, *row[6:]))
-                path.unlink(missing_ok=True)
+                self.objects.remove(ref.path)
                 self.db.execute("UPDATE artifacts SET format=?, bytes=0 WHERE key=?", (PRUNED, key))
 
     def pruned(self, key: str) -> bool:
@@ -477,7 +586,7 @@ class Store:
                 path = payload_path(self.root, ref) if ref.format != PRUNED else None
                 self._drop_manifest(ref)
                 if path is not None:
-                    path.unlink(missing_ok=True)
+                    self.objects.remove(ref.path)
                 self.db.execute("DELETE FROM artifacts WHERE key=?", (key,))
 
     def refs(self, stage: str, run: str | None = None) -> pd.DataFrame:
@@ -499,8 +608,12 @@ class Store:
 
     def jobs_table(self, run: str | None = None) -> pd.DataFrame:
         """Every execution attempt (of one run, or of every run), from the job log."""
-        runs = [run] if run else [p.name for p in (self.root / "runs").iterdir() if p.is_dir()]
-        files = sorted(f for r in runs for f in (self.root / "runs" / r / "jobs").glob("*.parquet"))
+        if self.objects.remote:
+            names = self.objects.list(f"runs/{self.run_dir(run).name if run else '*'}/jobs/*.parquet")
+            files: list[Any] = [io.BytesIO(self.objects.read(rel)) for rel in names]
+        else:
+            runs = [run] if run else [p.name for p in (self.root / "runs").iterdir() if p.is_dir()]
+            files = sorted(f for r in runs for f in (self.root / "runs" / r / "jobs").glob("*.parquet"))
         if not files:
             return pd.DataFrame(columns=["run", "key", "kind", "edge", "round", "status", "attempt", "start",
                                          "end", "seconds", "samples", "worker_pid", "error"])

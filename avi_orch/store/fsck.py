@@ -13,15 +13,21 @@ missing manifests and stale temporary files; it changes nothing unless asked to 
 ``rebuild`` writes a new catalog from the manifests (each payload verified first; damaged ones
 go to quarantine) into a temporary file and renames it into place, keeping the old catalog as
 ``catalog.sqlite.damaged-<time>``.
+
+A store URL (``s3://bucket/prefix``) is checked and rebuilt the same way: the manifests and payloads
+are read from the object store, the catalog is written in its local folder, and a rebuild makes that
+catalog the store's (``CoordinatorLease``'s ``catalog.json``), so a second machine can take over a
+store whose coordinator machine is gone.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import sqlite3
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,10 +40,12 @@ from avi_orch.store.catalog import (
     REF_COLUMNS,
     RUN_COLUMNS,
     catalog_error,
+    catalog_identity,
     os_error,
     stale_tmp,
 )
 from avi_orch.store.locks import store_lock
+from avi_orch.store.objects import LEASE, Objects, default_catalog, lease_for, local_path, open_objects
 from avi_orch.store.payloads import (
     FORMATS,
     KEY,
@@ -45,9 +53,27 @@ from avi_orch.store.payloads import (
     StoreError,
     manifest_path,
     object_path,
-    sha256_of,
-    write_json,
 )
+
+
+@dataclass
+class Where:
+    """A store being checked: its objects (a folder or a URL) and the local folder of its catalog."""
+
+    objects: Objects
+    catalog: Path  # the folder of catalog.sqlite, the locks and tmp/ (the store's folder, for a folder store)
+    location: str  # what to pass as --store
+
+    @property
+    def remote(self) -> bool:
+        return self.objects.remote
+
+
+def where(location: str | Path, catalog: str | Path | None = None) -> Where:
+    objects = open_objects(location)
+    if not objects.remote:
+        return Where(objects, local_path(location), objects.url)
+    return Where(objects, Path(catalog) if catalog is not None else default_catalog(objects.url), objects.url)
 
 SHOWN = 10  # findings listed per class; the rest are counted
 
@@ -56,7 +82,7 @@ SHOWN = 10  # findings listed per class; the rest are counted
 class Report:
     """What ``check`` or ``rebuild`` found (problems by class) and did."""
 
-    root: Path
+    root: Path | str
     problems: dict[str, list[str]] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     done: list[str] = field(default_factory=list)
@@ -85,19 +111,34 @@ class Report:
         return "\n".join(lines)
 
 
-def _store_lock(root: Path) -> Any:  # the gc protocol: refused while any run is running in the store
-    return store_lock(root, "avi-orch fsck")
+@contextmanager
+def _store_lock(at: Where, adopt: bool = False) -> Iterator[Any]:
+    """The gc protocol: refused while any run is running in the store (on this machine: the flock; on any
+    machine, for a store URL: the coordinator lease, which a rebuild takes for its new catalog)."""
+    with store_lock(at.catalog, "avi-orch fsck") as f:
+        if not at.remote:
+            yield f
+            return
+        with lease_for(at.objects, at.catalog, catalog_identity(at.catalog, at.objects)).held(adopt):
+            yield f
 
 
-def _lock_busy(root: Path) -> bool:
+def _lock_busy(at: Where) -> bool:
     try:
-        with _store_lock(root):
-            return False
+        with store_lock(at.catalog, "avi-orch fsck"):
+            pass
     except StoreError:
         return True
+    return at.remote and at.objects.exists(LEASE)  # another machine's coordinator may be writing
 
 
-def _require_store(root: Path) -> None:
+def _require_store(at: Where) -> None:
+    if at.remote:
+        if not ((at.catalog / "catalog.sqlite").exists() or at.objects.list("objects/*/*/*")
+                or at.objects.list("runs/*/run.json")):
+            raise StoreError(f"no avi-orch store at {at.location} (no objects there, and no catalog in {at.catalog})")
+        return
+    root = at.catalog
     if not root.is_dir() or not ((root / "catalog.sqlite").exists() or (root / "objects").is_dir()):
         raise StoreError(f"no avi-orch store at {root} (expected {root / 'catalog.sqlite'} or {root / 'objects'})")
 
@@ -130,28 +171,28 @@ def read_catalog(root: Path) -> tuple[dict[str, dict[str, Any]] | None, dict[str
         db.close()
 
 
-def payload_files(root: Path) -> dict[str, Path]:
-    """Every payload file under ``objects/`` by key (manifests, ``.json``, are not payloads)."""
+def payload_files(at: Where) -> dict[str, str]:
+    """Every payload under ``objects/`` by key, as a path in the store (manifests, ``.json``, are not payloads)."""
     exts = set(FORMATS.values())
-    objects = root / "objects"
-    return {p.name.split(".")[0]: p for p in objects.glob("*/*/*") if p.suffix in exts} if objects.is_dir() else {}
+    return {rel.rsplit("/", 1)[-1].split(".")[0]: rel for rel in at.objects.list("objects/*/*/*")
+            if os.path.splitext(rel)[1] in exts}
 
 
-def read_manifests(root: Path, report: Report) -> dict[str, dict[str, Any]]:
+def read_manifests(at: Where, report: Report) -> dict[str, dict[str, Any]]:
     """The artifacts' manifests by key, as catalog rows; unreadable or inconsistent ones are reported."""
     rows: dict[str, dict[str, Any]] = {}
-    for path in sorted((root / "objects").glob("*/*/*.json")) if (root / "objects").is_dir() else []:
+    for rel in at.objects.list("objects/*/*/*.json"):
         try:
-            manifest = json.loads(path.read_text())
+            manifest = json.loads(at.objects.read(rel))
             row = {c: manifest[c] for c in ARTIFACT_COLUMNS}
             for c in JSON_COLUMNS:
                 row[c] = json.dumps(row[c], sort_keys=True)  # as ``Store.commit`` wrote it
             expected = manifest_path(row["kind"], row["key"])
         except (OSError, ValueError, KeyError, TypeError, StoreError) as exc:
-            report.add("unreadable manifests", f"{path.relative_to(root)} ({type(exc).__name__})")
+            report.add("unreadable manifests", f"{rel} ({type(exc).__name__})")
             continue
-        if expected != path.relative_to(root).as_posix() or not _canonical(row):
-            report.add("unreadable manifests", f"{path.relative_to(root)} (names another artifact or path)")
+        if expected != rel or not _canonical(row):
+            report.add("unreadable manifests", f"{rel} (names another artifact or path)")
             continue
         rows[row["key"]] = row
     return rows
@@ -166,14 +207,17 @@ def _canonical(row: dict[str, Any]) -> bool:
     return any(row["path"] == object_path(row["kind"], row["key"], f) for f in formats)
 
 
-def verify(root: Path, row: dict[str, Any]) -> str:
+def verify(at: Where, row: dict[str, Any]) -> str:
     """'' when the row's payload is whole, else what is wrong with it ('missing' or why it is damaged)."""
-    path = root / row["path"]
-    if not path.is_file():
+    try:
+        size = at.objects.size(row["path"])
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
         return "missing"
-    if path.stat().st_size != row["bytes"]:
-        return f"damaged: {path.stat().st_size:,} bytes, {row['bytes']:,} expected"
-    if sha256_of(path) != row["sha256"]:
+    if not at.remote and not (at.catalog / row["path"]).is_file():
+        return "missing"
+    if size != row["bytes"]:
+        return f"damaged: {size:,} bytes, {row['bytes']:,} expected"
+    if at.objects.sha256(row["path"]) != row["sha256"]:
         return "damaged: checksum mismatch"
     return ""
 
@@ -183,31 +227,34 @@ def _short(row: dict[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------------- check
-def check(root: str | Path, fix: bool = False) -> Report:
+def check(root: str | Path, fix: bool = False, catalog: str | Path | None = None) -> Report:
     """Verify the store; with ``fix``, quarantine damaged payloads, forget missing ones, and remove
     orphans and stale temporary files (under the store lock: no run may be running)."""
-    root = Path(root)
-    _require_store(root)
+    at = where(root, catalog)
+    _require_store(at)
     if fix:
-        with _store_lock(root):
-            return _check(root, True)
-    return _check(root, False)
+        with _store_lock(at):
+            return _check(at, True)
+    return _check(at, False)
 
 
-def _check(root: Path, fix: bool) -> Report:
+def _check(at: Where, fix: bool) -> Report:
+    from avi_orch.store.catalog import manifested_runs
+
+    root = at.location
     report = Report(root)
-    busy = not fix and _lock_busy(root)
-    artifacts, runs, _, why = read_catalog(root)
-    manifests = read_manifests(root, report)
+    busy = not fix and _lock_busy(at)
+    artifacts, runs, _, why = read_catalog(at.catalog)
+    manifests = read_manifests(at, report)
     rebuild_hint = f"run 'avi-orch fsck --store {root} --rebuild' to rebuild the catalog from the payloads"
     if artifacts is None:  # still verify what a rebuild would restore
-        report.add("catalog", f"{root / 'catalog.sqlite'} cannot be used: {why}")
+        report.add("catalog", f"{at.catalog / 'catalog.sqlite'} cannot be used: {why}")
         report.notes.append(f"store {root}: {len(manifests)} artifacts in manifests")
     else:
         report.notes.append(f"store {root}: {len(artifacts)} artifacts, {len(runs)} runs in the catalog")
         for key in sorted(set(manifests) - set(artifacts)):
             report.add("lost from the catalog", f"{_short(manifests[key])} has a manifest but no catalog row")
-        for name in sorted({p.parent.name for p in (root / "runs").glob("*/run.json")} - set(runs)):
+        for name in sorted(manifested_runs(at.objects) - set(runs)):
             report.add("lost from the catalog", f"run {name} has a run.json but no catalog row")
     rows = manifests if artifacts is None else artifacts
     bad: list[dict[str, Any]] = []
@@ -217,30 +264,32 @@ def _check(root: Path, fix: bool) -> Report:
             continue
         if artifacts is not None and row["key"] not in manifests:
             report.add("without manifest", f"{_short(row)} (made before manifests; --rebuild writes them)")
-        if row["format"] != PRUNED and (problem := verify(root, row)):
+        if row["format"] != PRUNED and (problem := verify(at, row)):
             report.add("missing" if problem == "missing" else "damaged",
                        _short(row) + ("" if problem == "missing" else f": {problem[9:]}"))
             bad.append(row)
     if report.problems.get("catalog") or report.problems.get("lost from the catalog") \
             or report.problems.get("without manifest"):
         report.hint = rebuild_hint
-    files = payload_files(root)
+    files = payload_files(at)
     orphans = sorted(files[k] for k in set(files) - set(rows))
-    tmp = stale_tmp(root)
-    for path in orphans:
-        line = f"{path.relative_to(root)} ({path.stat().st_size:,} bytes, in no catalog row)"
+    tmp = stale_tmp(at.catalog)
+    for rel in orphans:
+        line = f"{rel} ({at.objects.size(rel):,} bytes, in no catalog row)"
         if busy:  # a running run writes its payloads before it commits them
             report.notes.append(f"possibly in flight (a run is running): {line}")
         else:
             report.add("orphans", line)
     for path in tmp:
-        report.add("stale tmp", f"{path.relative_to(root)}")
+        report.add("stale tmp", f"{path.relative_to(at.catalog)}")
     if fix:
         if bad and artifacts is not None:
-            _forget(root, bad, report)
+            _forget(at, bad, report)
             report.problems.pop("missing", None)
             report.problems.pop("damaged", None)
-        for path in [*orphans, *tmp]:
+        for rel in orphans:
+            at.objects.remove(rel)
+        for path in tmp:
             path.unlink(missing_ok=True)
         if orphans or tmp:
             report.done.append(f"removed {len(orphans)} orphans and {len(tmp)} stale temporary files")
@@ -253,11 +302,11 @@ def _check(root: Path, fix: bool) -> Report:
     return report
 
 
-def _forget(root: Path, rows: list[dict[str, Any]], report: Report) -> None:
+def _forget(at: Where, rows: list[dict[str, Any]], report: Report) -> None:
     """Quarantine damaged payloads and forget missing ones (their jobs run again on resume)."""
     from avi_orch.store.catalog import Store
 
-    store = Store(root, create=False)
+    store = Store(at.location, create=False, catalog=at.catalog if at.remote else None)
     try:
         for row in rows:
             ref = store.ref(row["key"])
@@ -270,26 +319,27 @@ def _forget(root: Path, rows: list[dict[str, Any]], report: Report) -> None:
 
 
 # ---------------------------------------------------------------------- rebuild
-def rebuild(root: str | Path, remove_orphans: bool = False) -> Report:
+def rebuild(root: str | Path, remove_orphans: bool = False, catalog: str | Path | None = None) -> Report:
     """Rebuild ``catalog.sqlite`` from the manifests (under the store lock: no run may be running)."""
-    root = Path(root)
-    _require_store(root)
-    with _store_lock(root):
+    at = where(root, catalog)
+    _require_store(at)
+    for sub in ("runs", "tmp", "checkpoints") if at.remote else ("objects", "runs", "tmp", "quarantine",
+                                                                 "checkpoints"):
+        (at.catalog / sub).mkdir(parents=True, exist_ok=True)
+    with _store_lock(at, adopt=True):
         try:
-            return _rebuild(root, remove_orphans)
+            return _rebuild(at, remove_orphans)
         except sqlite3.Error as exc:
-            raise catalog_error(root, exc) from None
+            raise catalog_error(at.catalog, exc) from None
         except OSError as exc:
-            raise os_error(root, exc) from None
+            raise os_error(at.catalog, exc) from None
 
 
-def _rebuild(root: Path, remove_orphans: bool) -> Report:
-    report = Report(root)
-    for sub in ("objects", "runs", "tmp", "quarantine", "checkpoints"):
-        (root / sub).mkdir(parents=True, exist_ok=True)
-    old_artifacts, old_runs, old_refs, why = read_catalog(root)
+def _rebuild(at: Where, remove_orphans: bool) -> Report:
+    report = Report(at.location)
+    old_artifacts, old_runs, old_refs, why = read_catalog(at.catalog)
     report.notes.append(f"old catalog: {'readable' if old_artifacts is not None else 'unusable, ' + why}")
-    manifests = read_manifests(root, report)
+    manifests = read_manifests(at, report)
     # a readable old catalog fills in what has no manifest (stores made before manifests existed)
     backfilled = {k: r for k, r in (old_artifacts or {}).items() if k not in manifests and _canonical(r)}
     artifacts: dict[str, dict[str, Any]] = {}
@@ -297,34 +347,33 @@ def _rebuild(root: Path, remove_orphans: bool) -> Report:
         if row["format"] == PRUNED:
             artifacts[key] = row
             continue
-        problem = verify(root, row)
+        problem = verify(at, row)
         if problem == "missing":
             report.add("missing", f"{_short(row)}: left out; 'avi-orch resume RUN' recomputes it")
-            (root / manifest_path(row["kind"], key)).unlink(missing_ok=True)
+            at.objects.remove(manifest_path(row["kind"], key))
         elif problem:
             report.add("damaged", f"{_short(row)}: {problem[9:]}; quarantined")
-            (root / manifest_path(row["kind"], key)).unlink(missing_ok=True)
-            shutil.move(str(root / row["path"]),
-                        root / "quarantine" / f"{key}.{int(time.time())}{Path(row['path']).suffix}")
+            at.objects.remove(manifest_path(row["kind"], key))
+            at.objects.move(row["path"], f"quarantine/{key}.{int(time.time())}{Path(row['path']).suffix}")
         else:
             artifacts[key] = row
             if key in backfilled:
-                write_json(root, root / manifest_path(row["kind"], key), _manifest(row))
-    runs = _rebuild_runs(root, old_runs, report)
-    refs = _rebuild_refs(root, old_refs, runs, artifacts)
-    orphans = sorted(p for k, p in payload_files(root).items() if k not in artifacts and k not in manifests)
-    for path in orphans:
+                at.objects.write_json(manifest_path(row["kind"], key), _manifest(row))
+    runs = _rebuild_runs(at, old_runs, report)
+    refs = _rebuild_refs(at, old_refs, runs, artifacts)
+    orphans = sorted(p for k, p in payload_files(at).items() if k not in artifacts and k not in manifests)
+    for rel in orphans:
         if remove_orphans:
-            path.unlink(missing_ok=True)
+            at.objects.remove(rel)
         else:
-            report.add("orphans", f"{path.relative_to(root)} (no manifest: never committed; --yes removes it)")
-    tmp = stale_tmp(root)  # before our own temporary catalog is there
+            report.add("orphans", f"{rel} (no manifest: never committed; --yes removes it)")
+    tmp = stale_tmp(at.catalog)  # before our own temporary catalog is there
     for path in tmp:
         if remove_orphans:
             path.unlink(missing_ok=True)
         else:
-            report.add("stale tmp", f"{path.relative_to(root)} (--yes removes it)")
-    kept = _swap_in(root, artifacts, runs, refs)
+            report.add("stale tmp", f"{path.relative_to(at.catalog)} (--yes removes it)")
+    kept = _swap_in(at.catalog, artifacts, runs, refs)
     report.done.append(f"rebuilt the catalog: {len(runs)} runs, {len(artifacts)} artifacts, {len(refs)} refs"
                        + (f"; the old catalog is kept as {kept}" if kept else ""))
     if remove_orphans and (orphans or tmp):
@@ -338,27 +387,35 @@ def _manifest(row: dict[str, Any]) -> dict[str, Any]:
     return {c: json.loads(row[c]) if c in JSON_COLUMNS else row[c] for c in ARTIFACT_COLUMNS}
 
 
-def _rebuild_runs(root: Path, old_runs: dict[str, dict[str, Any]], report: Report) -> dict[str, dict[str, Any]]:
+def _run_names(at: Where) -> list[str]:
+    """The runs the store has files of (a folder under ``runs/``; remotely, a run.json or task.toml)."""
+    if not at.remote:
+        runs = at.catalog / "runs"
+        return sorted(p.name for p in runs.iterdir() if p.is_dir()) if runs.is_dir() else []
+    return sorted({rel.split("/")[1] for rel in at.objects.list("runs/*/*") if rel.endswith(("/run.json",
+                                                                                              "/task.toml"))})
+
+
+def _rebuild_runs(at: Where, old_runs: dict[str, dict[str, Any]], report: Report) -> dict[str, dict[str, Any]]:
     runs: dict[str, dict[str, Any]] = {}
-    for run_dir in sorted(p for p in (root / "runs").iterdir() if p.is_dir()):
-        name = run_dir.name
+    for name in _run_names(at):
         row: dict[str, Any] | None = None
         try:
-            manifest = json.loads((run_dir / "run.json").read_text())
+            manifest = json.loads(at.objects.read(f"runs/{name}/run.json"))
             row = {c: manifest[c] for c in RUN_COLUMNS if c != "task"}
         except FileNotFoundError:
             if name in old_runs:
                 row = {c: old_runs[name][c] for c in RUN_COLUMNS if c != "task"}
-                write_json(root, run_dir / "run.json", row)  # made before manifests: written now
+                at.objects.write_json(f"runs/{name}/run.json", row)  # made before manifests: written now
         except (OSError, ValueError, KeyError, TypeError) as exc:
             report.add("unreadable manifests", f"runs/{name}/run.json ({type(exc).__name__})")
         if row is None:
-            if name not in old_runs and (run_dir / "task.toml").exists():
+            if name not in old_runs and at.objects.exists(f"runs/{name}/task.toml"):
                 report.add("runs not restored", f"{name}: no run.json (and no readable old catalog row)")
             continue
         try:
-            row["task"] = (run_dir / "task.toml").read_text()
-        except OSError:
+            row["task"] = at.objects.read(f"runs/{name}/task.toml").decode()
+        except (OSError, UnicodeDecodeError):
             row["task"] = old_runs.get(name, {}).get("task", "")
             if not row["task"]:
                 report.add("runs not restored", f"{name}: no task.toml")
@@ -369,7 +426,7 @@ def _rebuild_runs(root: Path, old_runs: dict[str, dict[str, Any]], report: Repor
     return runs
 
 
-def _rebuild_refs(root: Path, old_refs: list[dict[str, Any]], runs: dict[str, dict[str, Any]],
+def _rebuild_refs(at: Where, old_refs: list[dict[str, Any]], runs: dict[str, dict[str, Any]],
                   artifacts: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
     """The old catalog's refs (if readable) overlaid with each run's refs.jsonl: the last line of each
     (run, stage, edge, round) wins, as it did in the catalog; only refs whose artifact exists."""
@@ -377,10 +434,11 @@ def _rebuild_refs(root: Path, old_refs: list[dict[str, Any]], runs: dict[str, di
     for ref in old_refs:
         latest[(ref["run"], ref["stage"], ref["edge"], ref["round"])] = ref
     for name in runs:
-        path = root / "runs" / name / "refs.jsonl"
-        if not path.exists():
+        try:
+            text = at.objects.read(f"runs/{name}/refs.jsonl").decode(errors="replace")
+        except FileNotFoundError:
             continue
-        for line in path.read_text().splitlines():
+        for line in text.splitlines():
             try:
                 ref = json.loads(line)
                 ref = {c: ref[c] for c in REF_COLUMNS}

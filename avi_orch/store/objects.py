@@ -1,0 +1,551 @@
+"""Where a store's payloads and manifests live: a local folder (or shared mount), or any fsspec URL.
+
+``Objects`` is the small set of file operations the store needs, by path relative to the store:
+read, write whole, append a line, list, move, remove, exclusive create. ``LocalObjects`` is the
+POSIX folder of before (temporary file, fsync, rename); ``RemoteObjects`` is an fsspec filesystem
+(``s3://bucket/prefix`` through s3fs, or whatever backend is installed). An object store has no
+atomic rename, so there a payload is written once under its final, content-addressed path and the
+catalog entry, made by the coordinator after it verified the object's size and SHA-256, is the
+commit: an object without a catalog entry is garbage and never read.
+
+``CoordinatorLease`` keeps a second coordinator (another machine, with its own local catalog) from
+writing the same store: a ``coordinator.lock`` object created exclusively, renewed while held.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import shutil
+import socket
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from avi_orch.store.payloads import (
+    NO_SPACE,
+    ArtifactRef,
+    ChecksumError,
+    DiskFull,
+    StoreError,
+    _decode,
+    is_disk_full,
+    payload_path,
+    read_payload,
+    sha256_of,
+    write_file,
+    write_json,
+)
+
+LOCAL_PROTOCOLS = ("file", "local")
+
+
+def protocol_of(location: str | Path) -> str | None:
+    """The URL protocol of a ``--store`` value (``s3``), or None for a local folder."""
+    text = str(location)
+    if "://" not in text:
+        return None
+    proto = text.split("://", 1)[0].lower()
+    return None if proto in LOCAL_PROTOCOLS else proto
+
+
+def is_remote(location: str | Path) -> bool:
+    return protocol_of(location) is not None
+
+
+def local_path(location: str | Path) -> Path:
+    """A local store's folder (``file://`` URLs included)."""
+    text = str(location)
+    return Path(text.split("://", 1)[1]) if "://" in text else Path(text)
+
+
+class Objects:
+    """File operations on the store by relative path (``objects/...``, ``runs/<run>/...``)."""
+
+    url: str  # how messages name the store
+    remote: bool = False
+
+    def read(self, rel: str) -> bytes:
+        raise NotImplementedError
+
+    def write(self, rel: str, data: bytes) -> None:
+        """Write a whole object: it appears whole or not at all (or, remotely, is never read unverified)."""
+        raise NotImplementedError
+
+    def write_json(self, rel: str, obj: Any) -> None:
+        self.write(rel, (json.dumps(obj, sort_keys=True, indent=1) + "\n").encode())
+
+    def append(self, rel: str, line: str) -> None:
+        raise NotImplementedError
+
+    def exists(self, rel: str) -> bool:
+        raise NotImplementedError
+
+    def size(self, rel: str) -> int:
+        """Bytes of an object (FileNotFoundError if there is none)."""
+        raise NotImplementedError
+
+    def sha256(self, rel: str) -> str:
+        raise NotImplementedError
+
+    def remove(self, rel: str) -> None:
+        """Remove an object if it exists."""
+        raise NotImplementedError
+
+    def move(self, rel: str, to: str) -> None:
+        raise NotImplementedError
+
+    def list(self, pattern: str) -> list[str]:
+        """Relative paths matching a glob (``objects/*/*/*.json``), sorted."""
+        raise NotImplementedError
+
+    def create(self, rel: str, data: bytes) -> bool:
+        """Create an object only if there is none (False if one exists)."""
+        raise NotImplementedError
+
+    def forget(self) -> None:
+        """Drop what this process remembers of the store (another coordinator may have written it since)."""
+
+    def put_file(self, local: Path, rel: str) -> None:
+        """Upload a local file as an object."""
+        self.write(rel, local.read_bytes())
+
+    def get_file(self, rel: str, local: Path) -> None:
+        local.parent.mkdir(parents=True, exist_ok=True)
+        local.write_bytes(self.read(rel))
+
+    def intact(self, ref: ArtifactRef) -> bool:
+        """Whether ``ref``'s payload exists with its size and checksum."""
+        rel = _rel(ref)
+        try:
+            return self.size(rel) == ref.bytes and self.sha256(rel) == ref.sha256
+        except FileNotFoundError:
+            return False
+
+    def read_payload(self, ref: ArtifactRef) -> pd.DataFrame | dict[str, Any]:
+        """Read and checksum-verify a payload (torch with ``weights_only=True``, npz without pickles)."""
+        try:
+            data = self.read(_rel(ref))
+        except FileNotFoundError:
+            raise ChecksumError(f"artifact {ref.kind}/{ref.key} is missing at {ref.path}") from None
+        if hashlib.sha256(data).hexdigest() != ref.sha256:
+            raise ChecksumError(f"artifact {ref.kind}/{ref.key} fails its checksum ({self.url}/{ref.path})")
+        try:
+            return _decode(data, ref)
+        except Exception as exc:  # as payloads.read_payload: bytes that match but do not load
+            raise ChecksumError(f"artifact {ref.kind}/{ref.key} ({ref.path}) cannot be loaded safely "
+                                f"({type(exc).__name__}); it is not an avi-orch payload") from None
+
+
+def _rel(ref: ArtifactRef) -> str:
+    """A ref's canonical path (a damaged catalog row is refused, as on the local disk)."""
+    payload_path("", ref)
+    return ref.path
+
+
+class LocalObjects(Objects):
+    """A POSIX folder: the store of before, byte for byte (temporary file in ``tmp/``, fsync, rename)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.url = str(self.root)
+
+    def read(self, rel: str) -> bytes:
+        return (self.root / rel).read_bytes()
+
+    def write(self, rel: str, data: bytes) -> None:
+        target = self.root / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        write_file(self.root, target, data)
+
+    def write_json(self, rel: str, obj: Any) -> None:
+        target = self.root / rel
+        write_json(self.root, target, obj)
+
+    def append(self, rel: str, line: str) -> None:
+        target = self.root / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with open(target, "a") as f:  # one write per line: no interleaving
+            f.write(line)
+
+    def exists(self, rel: str) -> bool:
+        return (self.root / rel).exists()
+
+    def size(self, rel: str) -> int:
+        return (self.root / rel).stat().st_size
+
+    def sha256(self, rel: str) -> str:
+        return sha256_of(self.root / rel)
+
+    def remove(self, rel: str) -> None:
+        (self.root / rel).unlink(missing_ok=True)
+
+    def move(self, rel: str, to: str) -> None:
+        (self.root / to).parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(self.root / rel), self.root / to)
+
+    def list(self, pattern: str) -> list[str]:
+        return sorted(p.relative_to(self.root).as_posix() for p in self.root.glob(pattern))
+
+    def create(self, rel: str, data: bytes) -> bool:
+        target = self.root / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            return False
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        return True
+
+    def put_file(self, local: Path, rel: str) -> None:
+        target = self.root / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(local, target)
+
+    def read_payload(self, ref: ArtifactRef) -> pd.DataFrame | dict[str, Any]:
+        return read_payload(self.root, ref)
+
+    def intact(self, ref: ArtifactRef) -> bool:
+        path = payload_path(self.root, ref)
+        return path.exists() and path.stat().st_size == ref.bytes and sha256_of(path) == ref.sha256
+
+
+class RemoteObjects(Objects):
+    """An fsspec filesystem under a URL prefix. Objects are written by one PUT each (whole or not at all
+    on S3); the catalog entry, made after verification, is what commits a payload."""
+
+    remote = True
+
+    def __init__(self, url: str, fs: Any, base: str) -> None:
+        self.url, self.fs, self.base = url.rstrip("/"), fs, base.rstrip("/")
+        self._appended: dict[str, bytes] = {}  # what this process last wrote of each appended object
+
+    def _path(self, rel: str) -> str:
+        return f"{self.base}/{rel}"
+
+    @contextlib.contextmanager
+    def _errors(self, rel: str, writing: bool = False) -> Iterator[None]:
+        """Backend failures as one ``StoreError`` naming the object (a missing object read stays
+        FileNotFoundError; one on a write means the bucket is missing)."""
+        try:
+            yield
+        except FileNotFoundError:
+            if writing:
+                raise StoreError(f"the store {self.url}: cannot write {rel}: no such bucket or folder; create the "
+                                 "bucket first (or check the URL)") from None
+            raise
+        except (FileExistsError, StoreError):
+            raise
+        except Exception as exc:
+            text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            if is_disk_full(exc):
+                raise DiskFull(f"writing {self.url}/{rel}: {NO_SPACE}") from None
+            raise StoreError(f"the store {self.url}: {rel}: {text} ({type(exc).__name__}); check the URL, "
+                             "the credentials and that the bucket exists") from None
+
+    def read(self, rel: str) -> bytes:
+        with self._errors(rel):
+            return self.fs.cat_file(self._path(rel))
+
+    def write(self, rel: str, data: bytes) -> None:
+        with self._errors(rel, writing=True):
+            self.fs.pipe_file(self._path(rel), data)
+            self.fs.invalidate_cache(self._path(rel))
+
+    def append(self, rel: str, line: str) -> None:
+        """Object stores cannot append: rewrite the object with the line added (the coordinator, holding
+        the lease, is its only writer)."""
+        with self._errors(rel, writing=True):
+            if rel not in self._appended:
+                try:
+                    self._appended[rel] = self.fs.cat_file(self._path(rel))
+                except FileNotFoundError:
+                    self._appended[rel] = b""
+            data = self._appended[rel] + line.encode()
+            self.fs.pipe_file(self._path(rel), data)
+            self._appended[rel] = data
+
+    def forget(self) -> None:
+        self._appended.clear()
+        self.fs.invalidate_cache()
+
+    def exists(self, rel: str) -> bool:
+        with self._errors(rel):
+            self.fs.invalidate_cache(self._path(rel))
+            return self.fs.exists(self._path(rel))
+
+    def size(self, rel: str) -> int:
+        with self._errors(rel):
+            self.fs.invalidate_cache(self._path(rel))
+            return int(self.fs.info(self._path(rel))["size"])
+
+    def sha256(self, rel: str) -> str:
+        h = hashlib.sha256()
+        with self._errors(rel), self.fs.open(self._path(rel), "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+        return h.hexdigest()
+
+    def remove(self, rel: str) -> None:
+        with self._errors(rel):
+            try:
+                self.fs.rm_file(self._path(rel))
+            except FileNotFoundError:
+                pass
+            self.fs.invalidate_cache(self._path(rel))
+            self._appended.pop(rel, None)
+
+    def move(self, rel: str, to: str) -> None:
+        with self._errors(rel):  # copy, then delete: the object stays readable until the copy exists
+            self.fs.copy(self._path(rel), self._path(to))
+            self.fs.rm_file(self._path(rel))
+            self.fs.invalidate_cache()
+
+    def list(self, pattern: str) -> list[str]:
+        with self._errors(pattern):
+            self.fs.invalidate_cache()
+            found = self.fs.glob(self._path(pattern))
+        prefix = self.base.split("://", 1)[-1] + "/"
+        return sorted(p.split("://", 1)[-1][len(prefix):] for p in found)
+
+    def create(self, rel: str, data: bytes) -> bool:
+        with self._errors(rel, writing=True):
+            try:
+                with self.fs.open(self._path(rel), "xb") as f:  # S3: a conditional PUT (If-None-Match)
+                    f.write(data)
+            except FileExistsError:
+                return False
+            except (ValueError, NotImplementedError, TypeError):  # a backend without exclusive create
+                if self.fs.exists(self._path(rel)):
+                    return False
+                self.fs.pipe_file(self._path(rel), data)
+                time.sleep(0.5)  # best effort: whoever wrote last wins, and the other sees it is not theirs
+                return self.fs.cat_file(self._path(rel)) == data
+            self.fs.invalidate_cache(self._path(rel))
+            return True
+
+    def put_file(self, local: Path, rel: str) -> None:
+        with self._errors(rel, writing=True):
+            self.fs.put_file(str(local), self._path(rel))
+            self.fs.invalidate_cache(self._path(rel))
+
+    def get_file(self, rel: str, local: Path) -> None:
+        local.parent.mkdir(parents=True, exist_ok=True)
+        with self._errors(rel):
+            self.fs.get_file(self._path(rel), str(local))
+
+
+_OPENED: dict[str, RemoteObjects] = {}
+
+
+def open_objects(location: str | Path, option: str = "--store") -> Objects:
+    """The objects of a store at ``location``: a folder, or a URL of any installed fsspec backend.
+    A protocol fsspec does not know, or whose package is missing, is one line naming the fix."""
+    proto = protocol_of(location)
+    if proto is None:
+        return LocalObjects(local_path(location))
+    url = str(location).rstrip("/")
+    if not str(location).split("://", 1)[1].strip("/"):
+        raise StoreError(f"{option} {location}: name a bucket (and a prefix), e.g. {proto}://bucket/avi-orch")
+    if url in _OPENED:
+        return _OPENED[url]
+    try:
+        import fsspec
+        from fsspec.registry import known_implementations, registry
+    except ImportError:
+        raise StoreError(f"{option} {url}: a store URL needs fsspec; pip install 'avi-orch[s3]'") from None
+    if proto not in known_implementations and proto not in registry:
+        raise StoreError(f"{option} {url}: unknown protocol {proto!r}; give a folder, or a URL of an installed "
+                         "fsspec backend such as s3://bucket/prefix")
+    try:
+        fs, base = fsspec.core.url_to_fs(url)
+    except ImportError:
+        package = {"s3": "s3fs", "s3a": "s3fs", "gs": "gcsfs", "gcs": "gcsfs", "az": "adlfs", "abfs": "adlfs"}.get(
+            proto, "its fsspec package")
+        extra = " (pip install 'avi-orch[s3]')" if package == "s3fs" else ""
+        raise StoreError(f"{option} {url}: the {proto}:// backend needs {package}, which is not installed; "
+                         f"pip install {package}{extra}") from None
+    except Exception as exc:
+        raise StoreError(f"{option} {url}: cannot open it ({type(exc).__name__}: {exc})") from None
+    objects = _OPENED[url] = RemoteObjects(url, fs, base)
+    return objects
+
+
+def default_catalog(url: str) -> Path:
+    """Where a remote store's catalog lives by default: a folder per store URL in the user's cache."""
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "avi-orch" / "catalogs" / hashlib.sha256(url.encode()).hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------- the coordinator lease
+LEASE = "coordinator.lock"  # present while a coordinator writes the store
+WRITER = "catalog.json"  # which catalog last wrote the store (its id, host and folder)
+LEASE_SECONDS = 120.0  # a lease not renewed for this long is stale (the holder's clock against ours)
+
+
+def process_space() -> str:
+    """Where a pid means one process: this kernel boot and pid namespace (hostnames repeat across
+    containers and machines, so they do not tell whether a holder's pid can be checked here)."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        return f"{boot}:{os.stat('/proc/self/ns/pid').st_ino}"
+    except OSError:
+        return socket.gethostname()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class CoordinatorLease:
+    """One coordinator process at a time writes a store that has its catalog elsewhere (a remote store).
+
+    ``coordinator.lock`` holds the holder's host, pid, catalog folder, a token and the time it was last
+    renewed. It is created with an exclusive create (a conditional PUT on S3), renewed every
+    ``ttl / 4`` seconds by a daemon thread, and deleted on release. A held lease is refused at once
+    with one line, unless it is stale: its process is gone (same host) or it was not renewed for
+    ``ttl`` seconds (a machine that died). Re-entrant within a process (the runs of a sweep).
+
+    ``catalog.json`` names the catalog that last wrote the store. A coordinator whose own catalog is
+    another one is refused until it rebuilds its catalog from the store (``fsck --rebuild``), since
+    the store may hold runs and artifacts its catalog has never seen.
+    """
+
+    def __init__(self, objects: Objects, catalog_dir: Path, catalog_id: str, ttl: float = LEASE_SECONDS) -> None:
+        self.objects, self.catalog_dir, self.catalog_id, self.ttl = objects, catalog_dir, catalog_id, ttl
+        self.token = uuid.uuid4().hex
+        self.depth = 0
+        self.lost = ""  # why the lease was lost while held ('' while it is ours)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _record(self) -> dict[str, Any]:
+        return {"host": socket.gethostname(), "space": process_space(), "pid": os.getpid(),
+                "catalog": str(self.catalog_dir),
+                "catalog_id": self.catalog_id, "token": self.token, "renewed": time.time()}
+
+    def holder(self) -> dict[str, Any] | None:
+        try:
+            return json.loads(self.objects.read(LEASE))
+        except FileNotFoundError:
+            return None
+        except ValueError:  # a lock cut short: treat it as stale
+            return {}
+
+    def _stale(self, held: dict[str, Any]) -> bool:
+        if not held or not isinstance(held.get("renewed"), (int, float)):
+            return True
+        if held.get("space") == process_space() and isinstance(held.get("pid"), int) and not _alive(held["pid"]):
+            return True  # its process is gone: no need to wait for the lease to age
+        return time.time() - held["renewed"] > self.ttl
+
+    def acquire(self, adopt: bool = False) -> None:
+        """Take the lease (``adopt``: this catalog becomes the store's, as after a rebuild)."""
+        with self._lock:
+            if self.depth:
+                self.depth += 1
+                return
+            data = json.dumps(self._record()).encode()
+            if not self.objects.create(LEASE, data):
+                held = self.holder()
+                if held is not None and not self._stale(held):
+                    age = time.time() - float(held.get("renewed", 0))
+                    raise StoreError(
+                        f"the store {self.objects.url} is in use by another coordinator (host {held.get('host')}, "
+                        f"pid {held.get('pid')}, catalog {held.get('catalog')}, renewed {age:.0f} s ago); wait for "
+                        f"it to finish, or, if that machine is gone, try again once its lease is {self.ttl:.0f} s "
+                        "old")
+                self.objects.remove(LEASE)  # stale: its holder is gone
+                if not self.objects.create(LEASE, data):
+                    raise StoreError(f"the store {self.objects.url} was just taken by another coordinator; "
+                                     "wait for it to finish")
+            self.objects.forget()
+            try:
+                self._check_writer(adopt)
+            except BaseException:
+                self.objects.remove(LEASE)
+                raise
+            self.depth = 1
+            self.lost = ""
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._renew, daemon=True, name="avi-orch-lease")
+            self._thread.start()
+
+    def _check_writer(self, adopt: bool) -> None:
+        try:
+            writer = json.loads(self.objects.read(WRITER))
+        except (FileNotFoundError, ValueError):
+            writer = None
+        if writer is not None and writer.get("catalog_id") != self.catalog_id and not adopt:
+            raise StoreError(
+                f"the store {self.objects.url} was last written through another catalog (host {writer.get('host')}, "
+                f"{writer.get('catalog')}); this catalog ({self.catalog_dir}) may miss what it wrote: run "
+                f"'avi-orch fsck --store {self.objects.url} --rebuild' here first")
+        if writer is None or writer.get("catalog_id") != self.catalog_id:
+            self.objects.write_json(WRITER, {"catalog_id": self.catalog_id, "host": socket.gethostname(),
+                                             "catalog": str(self.catalog_dir), "since": time.time()})
+
+    def _renew(self) -> None:
+        while not self._stop.wait(self.ttl / 4):
+            try:
+                held = self.holder()
+                if not held or held.get("token") != self.token:  # not renewed in time, and taken over
+                    self.lost = (f"this coordinator lost its lease on {self.objects.url} to host "
+                                 f"{(held or {}).get('host')} pid {(held or {}).get('pid')} (not renewed for "
+                                 f"{self.ttl:.0f} s: a network outage?); it stops writing the store")
+                    return
+                self.objects.write(LEASE, json.dumps(self._record()).encode())
+            except StoreError as exc:  # a network hiccup: try again at the next renewal
+                logging.getLogger("avi_orch").warning("renewing the lease on %s: %s", self.objects.url, exc)
+
+    def release(self) -> None:
+        with self._lock:
+            if self.depth == 0:
+                return
+            self.depth -= 1
+            if self.depth:
+                return
+            self._stop.set()
+            if self._thread is not None:
+                self._thread.join(timeout=5)
+            with contextlib.suppress(StoreError):
+                held = self.holder()
+                if held and held.get("token") == self.token:
+                    self.objects.remove(LEASE)
+
+    @contextlib.contextmanager
+    def held(self, adopt: bool = False) -> Iterator[None]:
+        self.acquire(adopt)
+        try:
+            yield
+        finally:
+            self.release()
+
+
+_LEASES: dict[str, CoordinatorLease] = {}
+_LEASES_LOCK = threading.Lock()
+
+
+def lease_for(objects: Objects, catalog_dir: Path, catalog_id: str) -> CoordinatorLease:
+    """The process's one lease on a store (the runs of a sweep share it)."""
+    with _LEASES_LOCK:
+        key = f"{objects.url}\n{catalog_id}"
+        if key not in _LEASES:
+            _LEASES[key] = CoordinatorLease(objects, catalog_dir, catalog_id)
+        return _LEASES[key]

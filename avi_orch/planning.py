@@ -90,12 +90,19 @@ def value_iteration(adp: ADP, sweeps: int = 500, v_min: float = -1.0, tolerance:
     ``tolerance = 0`` is the reference's fixed 500 sweeps.
     """
     values = np.zeros(adp.n_states)
+    if not len(adp.source):
+        return values, sweeps
+    # options come in (source, j) order: each region's options are one segment, so its max is one
+    # reduceat (the same values as ``region_max``, a fraction of the time of np.maximum.at)
+    first = np.flatnonzero(np.r_[True, adp.source[1:] != adp.source[:-1]])
+    regions = adp.source[first]
+    assert np.all(np.diff(adp.source) >= 0), "options must be in source order"
     for sweep in range(1, sweeps + 1):
-        new = region_max(adp.source, q_values(adp, values), adp.n_states, v_min)
-        change = np.abs(new - values).max()
+        new = np.zeros(adp.n_states)
+        new[regions] = np.maximum(np.maximum.reduceat(q_values(adp, values), first), v_min)
+        if tolerance > 0 and np.abs(new - values).max() <= tolerance:
+            return new, sweep
         values = new
-        if tolerance > 0 and change <= tolerance:
-            return values, sweep
     return values, sweeps
 
 

@@ -5,7 +5,8 @@ and seed into two stores with the old and the new code, then
 
     python bench/compare_tables.py STORE_BEFORE STORE_AFTER RUN [RUN_AFTER]
 
-prints, per table, the row counts and whether the tables are identical (wall-clock columns left out).
+prints, per table, the row counts and whether the tables are identical (wall-clock columns left out, and
+columns only one side has named).
 """
 
 from __future__ import annotations
@@ -26,9 +27,12 @@ def main() -> None:
     for name in TABLES:
         a = before.table(name, run=run_a).drop(columns=["run", "wall_seconds"], errors="ignore")
         b = after.table(name, run=run_b).drop(columns=["run", "wall_seconds"], errors="ignore")
-        equal = a.shape == b.shape and a.reset_index(drop=True).equals(b.reset_index(drop=True))
+        shared = [c for c in a.columns if c in b.columns]  # a column one side added is reported, not compared
+        extra = sorted(set(a.columns) ^ set(b.columns))
+        equal = len(a) == len(b) and a[shared].reset_index(drop=True).equals(b[shared].reset_index(drop=True))
         same &= equal
-        print(f"{name:13} {len(a):>8} rows before, {len(b):>8} after, identical: {equal}")
+        note = f" (compared without the columns only one side has: {', '.join(extra)})" if extra else ""
+        print(f"{name:13} {len(a):>8} rows before, {len(b):>8} after, identical: {equal}{note}")
     sys.exit(0 if same else 1)
 
 

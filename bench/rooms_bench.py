@@ -134,6 +134,7 @@ def main() -> None:
     ap.add_argument("--engines", default="compiled",
                     help="comma-separated env.engine values to run the task with (e.g. compiled,numpy)")
     ap.add_argument("--skip-run", action="store_true", help="only measure throughput")
+    ap.add_argument("--skip-throughput", action="store_true", help="only run the task")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -141,6 +142,8 @@ def main() -> None:
     if not args.skip_run:
         for engine in engines:
             run_task(args, task_with_engine(args.task, engine, Path(args.store) / "tasks", args.rounds), engine)
+    if args.skip_throughput:
+        return
     for b in (1, 60, 4096):
         print(f"rooms env throughput B={b:>4}: {env_throughput(b):>12,.0f} state-steps/s")
     for engine in engines:

@@ -64,3 +64,22 @@ def test_self_loops_converge(seed):
     values, _ = value_iteration(adp, sweeps=2000)
     q = adp.R + adp.P @ values
     assert values[0] == pytest.approx(max(q[0], q[1]))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_segment_max_gives_the_values_of_the_per_option_scatter(seed):
+    """value_iteration's reduceat over each region's options is region_max (np.maximum.at), bit for bit."""
+    from avi_orch.planning import q_values, region_max
+
+    rng = np.random.default_rng(seed)
+    k = 12
+    edges = [sorted(rng.choice([t for t in range(k) if t != q], size=rng.integers(0, 4), replace=False).tolist())
+             for q in range(k)]
+    adp = ADP.empty(edges)
+    adp.P[:] = rng.uniform(0, 1, adp.P.shape) * (rng.uniform(size=adp.P.shape) < 0.3) / 3
+    adp.R[:] = rng.uniform(-0.5, 1, adp.R.shape)
+    values = np.zeros(adp.n_states)
+    for _ in range(200):
+        values = region_max(adp.source, q_values(adp, values), adp.n_states, -1.0)
+    got, sweeps = value_iteration(adp, sweeps=200, v_min=-1.0)
+    assert sweeps == 200 and np.array_equal(got, values)

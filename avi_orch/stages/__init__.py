@@ -14,10 +14,12 @@ import time
 import traceback
 from dataclasses import dataclass, field
 
+import pandas as pd
+
 from avi_orch.families import FAMILIES
 from avi_orch.keys import companion_identity, fingerprint
 from avi_orch.learners import LEARNERS
-from avi_orch.stages.common import JobSpec, StageOutput
+from avi_orch.stages.common import JobSpec, StageOutput, remember_table
 from avi_orch.store.payloads import Arrays, ArtifactRef, write_payload
 
 
@@ -63,6 +65,8 @@ def execute(spec: JobSpec) -> JobResult:
         if companions:
             meta["companions"] = {ref.kind: ref.key for ref in companions}
         ref = write_payload(spec.root, STAGES[spec.kind].output, spec.key, out.payload)
+        if isinstance(out.payload, pd.DataFrame):  # the round's next stage may run in this process
+            remember_table(spec.key, out.payload)
         for path in (*spec.checkpoint.parent.glob(f"{spec.key}.*"), spec.progress_file):
             path.unlink(missing_ok=True)
         return JobResult(spec.key, ref, meta, os.getpid(), start, time.time(), companions=companions)

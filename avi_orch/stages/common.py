@@ -79,8 +79,31 @@ def learner_of(spec: JobSpec) -> Learner:
     return LEARNERS.get(spec.learner)
 
 
+# This process's recent tables (D, the ADP, the plan) by store key, as with the options below: the next
+# stage of a round, or the next round's train jobs, often run where the table was made or last read.
+_TABLES: OrderedDict[str, pd.DataFrame] = OrderedDict()
+TABLES_KEPT = 16
+
+
+def remember_table(key: str, frame: pd.DataFrame) -> None:
+    _TABLES[key] = frame
+    _TABLES.move_to_end(key)
+    while len(_TABLES) > TABLES_KEPT:
+        _TABLES.popitem(last=False)
+
+
 def load(root: str, ref: ArtifactRef | None) -> Any:
-    return None if ref is None else read_payload(root, ref)
+    """An input payload, checksum verified when read; a table this process has seen comes from memory
+    (a copy: stages may change what they load)."""
+    if ref is None:
+        return None
+    if ref.format != "parquet":
+        return read_payload(root, ref)
+    frame = _TABLES.get(ref.key)
+    if frame is None:
+        frame = read_payload(root, ref)
+    remember_table(ref.key, frame)
+    return frame.copy()
 
 
 # This process's recent option states by store key: estimate, collect and evaluate read all options of

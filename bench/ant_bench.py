@@ -84,15 +84,15 @@ def throughput(steps: int) -> None:
 
 def stacked(agents: int = 3, n: int = 300) -> None:
     """Would one stacked model for a round's edges be faster? Critic updates of K agents, as K separate
-    ``Critic`` pairs or as one module with (2K, ·, ·) weights and batched matmuls (the same FLOPs)."""
+    ``TwinCritic`` modules or as one module with (2K, ·, ·) weights and batched matmuls (the same FLOPs)."""
     import torch
     from torch import nn
 
-    from avi_orch.learners.td3 import Critic
+    from avi_orch.learners.td3 import TwinCritic
 
     torch.set_num_threads(1)
     obs, act, target = torch.randn(100, 30), torch.randn(100, 8), torch.randn(100)
-    separate = [nn.ModuleList([Critic(30, 8, (300, 300)) for _ in range(2)]) for _ in range(agents)]
+    separate = [TwinCritic(30, 8, (300, 300)) for _ in range(agents)]
     opts = [torch.optim.Adam(c.parameters(), fused=True) for c in separate]
     k = 2 * agents
 
@@ -106,7 +106,8 @@ def stacked(agents: int = 3, n: int = 300) -> None:
 
     def one_separate() -> None:
         for critics, o in zip(separate, opts, strict=True):
-            loss = sum(nn.functional.huber_loss(c(obs, act), target) for c in critics)
+            q = critics(obs, act)
+            loss = nn.functional.huber_loss(q, target.expand_as(q), reduction="sum") / len(target)
             o.zero_grad()
             loss.backward()
             o.step()

@@ -18,9 +18,10 @@ change (Q17): a timeout is *not* a terminal for the TD
 target (``timeout_terminal = false``); the reference's behaviour is
 ``timeout_terminal = true``.
 
-Speed (measured in bench/ant_bench.py against bench/plain_td3.py): fused Adam,
-the critic's parameters frozen while the actor's loss backpropagates through
-it, and one foreach lerp for the target networks. The env step (one mujoco
+Speed (measured in bench/ant_bench.py against bench/plain_td3.py): both critics
+as one module with stacked weights (one batched matmul per layer, one optimiser
+step), fused Adam, the critic's parameters frozen while the actor's loss
+backpropagates through it, and one foreach lerp for the target networks. The env step (one mujoco
 rollout call) is ~4% of a training step; the update is the cost.
 """
 
@@ -78,16 +79,36 @@ class Actor(nn.Module):
         return self.net(obs) * self.bound
 
 
-class Critic(nn.Module):
-    """observation → 300 → concat action → 300 → 1, as the reference's critic."""
+class TwinCritic(nn.Module):
+    """Both critics, observation → h0 → concat action → h1 → 1 each (the reference's critic), as one
+    module: every weight stacked on a leading axis of 2, so each layer of both is one batched matmul
+    and one optimiser step covers both. The concat is split: ``[h, a] W2 = h W2h + a W2a``. Weights
+    and biases start uniform in ±1/√fan_in, as ``nn.Linear``'s."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, int]) -> None:
         super().__init__()
-        self.obs_layer = nn.Sequential(nn.Linear(obs_dim, hidden[0]), nn.ReLU())
-        self.joint = nn.Sequential(nn.Linear(hidden[0] + act_dim, hidden[1]), nn.ReLU(), nn.Linear(hidden[1], 1))
+        h0, h1 = hidden
+
+        def uniform(fan_in: int, *shape: int) -> nn.Parameter:
+            bound = 1.0 / fan_in**0.5
+            return nn.Parameter(torch.empty(2, *shape).uniform_(-bound, bound))
+
+        self.w1, self.b1 = uniform(obs_dim, obs_dim, h0), uniform(obs_dim, 1, h0)
+        joint = h0 + act_dim
+        self.w2h, self.w2a, self.b2 = uniform(joint, h0, h1), uniform(joint, act_dim, h1), uniform(joint, 1, h1)
+        self.w3, self.b3 = uniform(h1, h1, 1), uniform(h1, 1, 1)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return self.joint(torch.cat([self.obs_layer(obs), act], dim=-1)).squeeze(-1)
+        """Q of both critics, (2, B)."""
+        h = torch.relu(torch.baddbmm(self.b1, obs.expand(2, *obs.shape), self.w1))
+        h = torch.relu(torch.baddbmm(torch.baddbmm(self.b2, h, self.w2h), act.expand(2, *act.shape), self.w2a))
+        return torch.baddbmm(self.b3, h, self.w3).squeeze(-1)
+
+    def first(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Q of the first critic alone, (B,): what the actor's loss needs."""
+        h = torch.relu(torch.addmm(self.b1[0], obs, self.w1[0]))
+        h = torch.relu(torch.addmm(torch.addmm(self.b2[0], h, self.w2h[0]), act, self.w2a[0]))
+        return torch.addmm(self.b3[0], h, self.w3[0]).squeeze(-1)
 
 
 class ReplayBuffer:
@@ -143,9 +164,9 @@ class TD3:
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.actor = Actor(obs_dim, act_dim, config.hidden, bound_t)
-        self.critics = nn.ModuleList([Critic(obs_dim, act_dim, config.hidden) for _ in range(2)])
+        self.critics = TwinCritic(obs_dim, act_dim, config.hidden)
         self.actor_target = Actor(obs_dim, act_dim, config.hidden, bound_t)
-        self.critics_target = nn.ModuleList([Critic(obs_dim, act_dim, config.hidden) for _ in range(2)])
+        self.critics_target = TwinCritic(obs_dim, act_dim, config.hidden)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.critics_target.load_state_dict(self.critics.state_dict())
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, fused=True)
@@ -166,23 +187,23 @@ class TD3:
         with torch.no_grad():
             noise = (torch.randn_like(act) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
             next_act = torch.clamp(self.actor_target(next_obs) + noise, -self.bound_t, self.bound_t)
-            target_q = torch.min(*(c(next_obs, next_act) for c in self.critics_target))
+            target_q = self.critics_target(next_obs, next_act).amin(0)
             target = rew + cfg.gamma * (1.0 - done) * target_q  # done: see timeout_terminal (Q17)
-        qs = [c(obs, act) for c in self.critics]
-        critic_loss = sum(nn.functional.huber_loss(q, target) for q in qs)
-        self.critic_opt.zero_grad()
+        q = self.critics(obs, act)
+        # the sum of both critics' mean Huber losses
+        critic_loss = nn.functional.huber_loss(q, target.expand_as(q), reduction="sum") / q.shape[1]
+        self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
-        out = {"critic_loss": float(critic_loss.detach()), "q": float(qs[0].detach().mean())}
+        out = {"critic_loss": float(critic_loss.detach()), "q": float(q[0].detach().mean())}
         self.train_steps += 1
         if self.train_steps % cfg.actor_every == 0:
-            critic = self.critics[0]
-            critic.requires_grad_(False)  # the actor's loss needs no critic weight gradients
-            actor_loss = -critic(obs, self.actor(obs)).mean()
-            self.actor_opt.zero_grad()
+            self.critics.requires_grad_(False)  # the actor's loss needs no critic weight gradients
+            actor_loss = -self.critics.first(obs, self.actor(obs)).mean()
+            self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_opt.step()
-            critic.requires_grad_(True)
+            self.critics.requires_grad_(True)
             out["actor_loss"] = float(actor_loss.detach())
         if self.train_steps % cfg.target_every == 0:
             with torch.no_grad():

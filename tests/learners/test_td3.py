@@ -86,3 +86,24 @@ def test_replay_buffer_state_round_trips_and_shrinks_to_the_newest():
     small = TD3(1, 1, 1.0, TD3Config(hidden=(8, 8), buffer_size=3), seed=0)
     small.buffer.load(a.replay())  # smaller: the newest three, oldest first
     assert small.replay()["rew"].tolist() == [3, 4, 5] and small.buffer.full
+
+
+def test_twin_critic_is_two_reference_critics():
+    """The stacked module computes, per critic, observation → h0 → concat action → h1 → 1 with the same weights."""
+    import torch
+
+    from avi_orch.learners.td3 import TwinCritic
+
+    torch.manual_seed(0)
+    twin = TwinCritic(5, 3, (7, 6))
+    obs, act = torch.randn(4, 5), torch.randn(4, 3)
+    q = twin(obs, act)
+    assert q.shape == (2, 4)
+    for k in range(2):
+        h = torch.relu(obs @ twin.w1[k] + twin.b1[k])
+        w2 = torch.cat([twin.w2h[k], twin.w2a[k]])  # the reference's Linear(h0 + act_dim, h1) on [h, a]
+        h = torch.relu(torch.cat([h, act], 1) @ w2 + twin.b2[k])
+        torch.testing.assert_close(q[k], (h @ twin.w3[k] + twin.b3[k]).squeeze(-1))
+    torch.testing.assert_close(twin.first(obs, act), q[0])
+    bound = 1 / (7 + 3) ** 0.5  # nn.Linear's init on the joint layer's fan-in
+    assert twin.w2h.abs().max() <= bound and twin.w2a.abs().max() <= bound

@@ -12,6 +12,7 @@
    and its recent training-episode success.
 
     python bench/ant_bench.py [--rounds 1] [--steps 100000] [--store artifacts/bench-ant] [--no-train]
+                              [--set avi.stop_success=0.8 ...] [--until 0.8] [--wall-budget 7200] [--name RUN]
     python bench/ant_bench.py --report ant-maze-100000     # the report again, from the store
 """
 
@@ -135,7 +136,12 @@ def stacked(agents: int = 3, n: int = 300) -> None:
           f"(ratio {a / b:.2f}x)")
 
 
-def train(rounds: int, steps: int, store_root: str, workers: int) -> None:
+def train(rounds: int, steps: int, store_root: str, workers: int, settings: list[str] | None = None,
+          name: str | None = None, until: float = 0.8, wall_budget: float = float("inf")) -> None:
+    """AntMaze round after round until the task success reaches ``until`` or the run's wall clock passes
+    ``wall_budget`` seconds (checked after each round), at most ``rounds`` rounds. Each step re-runs the
+    task with one more round: the finished rounds are found in the store, so an interrupted benchmark
+    resumes where it stopped (run it again with the same arguments)."""
     import tomllib
 
     from avi_orch import open_store
@@ -145,19 +151,25 @@ def train(rounds: int, steps: int, store_root: str, workers: int) -> None:
     from avi_orch.scheduler import Scheduler, process_pool
     from avi_orch.task import apply_overrides, task_from_dict
 
-    document = apply_overrides(tomllib.loads((ROOT / "jobs" / "ant_maze.toml").read_text()),
-                               [f"avi.rounds={rounds}", f"learner.steps={steps}"])
-    task = task_from_dict(document, "jobs/ant_maze.toml")
-    run = f"ant-maze-{steps}"
+    settings = [f"learner.steps={steps}", *(settings or [])]
+    run = name or f"ant-maze-{steps}"
     store = open_store(store_root, create=True)
-    offset = prepare_run(store, task, run, force=True)
-    print(f"AntMaze: {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} workers")
-    scheduler = Scheduler(store, run, lambda: process_pool(workers), clock_offset=offset,
-                          on_event=progress_printer(print, False))
-    try:
-        AAVI(task, store, scheduler, print).run()
-    finally:
-        scheduler.close()
+    print(f"AntMaze: up to {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} "
+          f"workers, until success >= {until} or {wall_budget:g} s of wall; settings {settings}; run {run}")
+    for r in range(1, rounds + 1):
+        document = apply_overrides(tomllib.loads((ROOT / "jobs" / "ant_maze.toml").read_text()),
+                                   [f"avi.rounds={r}", *settings])
+        task = task_from_dict(document, "jobs/ant_maze.toml")
+        offset = prepare_run(store, task, run, force=True)
+        scheduler = Scheduler(store, run, lambda: process_pool(workers), clock_offset=offset,
+                              on_event=progress_printer(print, False))
+        try:
+            AAVI(task, store, scheduler, print).run()
+        finally:
+            scheduler.close()
+        last = store.table("evaluations", run=run).iloc[-1]
+        if last.success_rate >= until or last.wall_seconds >= wall_budget:
+            break
     store.set_status(run, "done")
     report(store, run, task.avi.estimate_rollouts)
 
@@ -202,6 +214,11 @@ def main() -> None:
     parser.add_argument("--no-throughput", action="store_true")
     parser.add_argument("--no-train", action="store_true")
     parser.add_argument("--report", metavar="RUN", help="only print the per-round report of RUN from --store")
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                        help="a task setting over jobs/ant_maze.toml, e.g. avi.stop_success=0.8 (repeatable)")
+    parser.add_argument("--name", help="run name (default: ant-maze-STEPS)")
+    parser.add_argument("--until", type=float, default=0.8, help="stop once the task success reaches this")
+    parser.add_argument("--wall-budget", type=float, default=float("inf"), help="stop after this many seconds")
     args = parser.parse_args()
     if args.report:
         from avi_orch import open_store
@@ -212,7 +229,8 @@ def main() -> None:
         throughput(args.throughput_steps)
         stacked()
     if not args.no_train:
-        train(args.rounds, args.steps, args.store, args.workers)
+        train(args.rounds, args.steps, args.store, args.workers, args.settings, args.name, args.until,
+              args.wall_budget)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ Deliberate choices, each documented in the task file (``[learner]``):
   the same mean and scale. Here each dimension has its own running mean and
   standard deviation. As in the reference the statistics restart at each
   A-AVI round (``ars`` call) and are applied from the second iteration on.
+  ``"reference"`` is the code's normaliser, bug included, for the Q1 ablation.
 * ``reference_step = true`` keeps the reference's extra factor ν in the update
   θ ← θ + α·ν/(b·σ_R) Σ (r⁺ − r⁻) δ (Q2); ``false`` is the ARS paper's α/(b·σ_R).
 * ``success_bonus`` scales the sparse term of the reference's ARS objective
@@ -46,8 +47,9 @@ class ARSConfig:
     success_bonus: float = setting(10.0, "Sparse term of the ARS objective (the code's 10; the task reward "
                                          "stays 1).", gt=0)
     reference_step: bool = setting(True, "Keep the reference's extra factor ν in the ARS step (Q2).")
-    normalization: str = setting("per-dimension", "Observation normaliser: per dimension (fixes Q1) or none.",
-                                 choices=("per-dimension", "none"))
+    normalization: str = setting("per-dimension", "Observation normaliser: per dimension (fixes Q1), the "
+                                                  "reference's (Q1: one shift and scale from all coordinates), "
+                                                  "or none.", choices=("per-dimension", "reference", "none"))
     closest_includes_final: bool = setting(False, "Count the final state in the objective's closest "
                                                   "approach (the code does not, Q7).")
     paired_starts: bool = setting(False, "θ+νδ and θ−νδ start from the same state (common random numbers).")
@@ -75,6 +77,24 @@ class RunningStats:
         mean = self.total / self.n
         var = np.maximum(self.total_sq / self.n - mean**2, 0.0)
         return mean, np.where(var > 1e-8, np.sqrt(var), 1.0)
+
+
+class ReferenceStats(RunningStats):
+    """The reference's normaliser, bug included (Q1, ``normalization = "reference"``): every dimension's
+    accumulators get the sum of *all* coordinates, so each input is shifted by mean s0 + mean s1 and
+    divided by √(mean s0² + mean s1²), a second moment with no mean subtracted."""
+
+    def push(self, x: np.ndarray) -> None:
+        self.n += len(x)
+        self.total += x.sum()
+        self.total_sq += (x * x).sum()
+
+    def mean_std(self) -> tuple[np.ndarray, np.ndarray]:
+        second = self.total_sq / self.n
+        return self.total / self.n, np.where(second > 1e-8, np.sqrt(second), 1.0)
+
+
+NORMALISERS: dict[str, type[RunningStats]] = {"per-dimension": RunningStats, "reference": ReferenceStats}
 
 
 def edge_objective(rollouts: OptionRollouts, target: int, config: ARSConfig, gamma: float) -> np.ndarray:
@@ -154,8 +174,8 @@ def train_ars(
     """
     n, b = config.directions, config.top
     if progress is None:
-        progress = ARSProgress(stats=RunningStats(policy.sizes[0]) if config.normalization == "per-dimension"
-                               else None)
+        normaliser = NORMALISERS.get(config.normalization)
+        progress = ARSProgress(stats=normaliser(policy.sizes[0]) if normaliser else None)
     if progress.trace is None:
         progress.trace = {k: np.zeros((config.iterations, 2 * n), dtype) for k, dtype in TRACED.items()}
     stats = progress.stats
@@ -266,7 +286,7 @@ class ARS(Learner):
         policy = MLPPolicy.from_state_dict({k[7:]: v for k, v in state.items() if k.startswith("policy.")})
         stats = None
         if "stats.n" in state:
-            stats = RunningStats(policy.sizes[0])
+            stats = NORMALISERS[job.config.normalization](policy.sizes[0])
             stats.n = state["stats.n"]
             stats.total, stats.total_sq = state["stats.total"].numpy().copy(), state["stats.total_sq"].numpy().copy()
         rng.bit_generator.state = json.loads(state["rng"])

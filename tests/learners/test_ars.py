@@ -70,3 +70,23 @@ def test_policy_state_dict_round_trip():
     states = rng.uniform(0, 30, size=(5, 2))
     np.testing.assert_array_equal(back.act(states), policy.act(states))
     assert policy.state_dict()["0.weight"].shape == (30, 2)  # nn.Linear layout
+
+
+def test_reference_normaliser_shares_one_shift_and_scale():
+    """Q1 as the code has it: every dimension gets mean s0 + mean s1 and sqrt(mean s0² + mean s1²)."""
+    from avi_orch.learners.ars import ReferenceStats
+
+    stats = ReferenceStats(2)
+    x = np.array([[1.0, 10.0], [3.0, 20.0]])
+    stats.push(x[:1])
+    stats.push(x[1:])
+    mean, std = stats.mean_std()
+    np.testing.assert_allclose(mean, [17.0, 17.0])  # (1 + 3)/2 + (10 + 20)/2
+    np.testing.assert_allclose(std, np.sqrt([(1 + 9) / 2 + (100 + 400) / 2] * 2))
+    problem = rooms_problem("four-rooms")
+    rng = np.random.default_rng(0)
+    policy = MLPPolicy.initial((2, 8, 2), SCALE, rng)
+    policy, progress = train_ars(policy, ARSConfig(iterations=3, directions=4, top=2, normalization="reference"),
+                                 problem, 0, 1, lambda n, r: problem.regions.sample_centre(0, n, r), rng)
+    assert isinstance(progress.stats, ReferenceStats)
+    assert policy.obs_mean[0] == policy.obs_mean[1] and policy.obs_std[0] == policy.obs_std[1]

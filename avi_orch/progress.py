@@ -24,11 +24,19 @@ def setup_logging(verbose: bool) -> None:
                         format="avi-orch: %(levelname)s: %(message)s")
 
 
-def _describe(record: dict[str, Any]) -> str:
+def describe(record: dict[str, Any]) -> str:
+    """A running train job's progress record (``progress/<key>.json``) as one line: work done, recent
+    success, and where the learner reports them its distance to the target and critic loss, so a
+    stuck edge shows."""
     text = f"{record['done']:,}/{record['total']:,} {record['unit']}"
     if "episodes" in record:
         text += f", {record['episodes']} episodes"
-    return text + f", recent success {record['success']:.2f}"
+    text += f", recent success {record['success']:.2f}"
+    if record.get("distance") is not None:
+        text += f", distance to target {record['distance']:.2f}"
+    if record.get("critic_loss") is not None:
+        text += f", critic loss {record['critic_loss']:.3g}"
+    return text
 
 
 def progress_printer(echo: Echo, tty: bool) -> Callable[[str, Any, int, int], None]:
@@ -48,7 +56,7 @@ def progress_printer(echo: Echo, tty: bool) -> Callable[[str, Any, int, int], No
                 bar = bars[spec.round] = tqdm(total=total, desc=f"round {spec.round} train", unit="option",
                                               leave=False, dynamic_ncols=True)
             if what == "progress":
-                running[spec.key] = f"{spec.edge}: {_describe(outcome.meta)}"
+                running[spec.key] = f"{spec.edge}: {describe(outcome.meta)}"
             else:
                 running.pop(spec.key, None)
                 bar.update(done - bar.n)
@@ -62,7 +70,7 @@ def progress_printer(echo: Echo, tty: bool) -> Callable[[str, Any, int, int], No
             tenth = 10 * record["done"] // max(record["total"], 1)
             if tenth > shown.get(spec.key, 0):
                 shown[spec.key] = tenth
-                echo(f"  round {spec.round} train {done}/{total} {spec.edge}: {_describe(record)}")
+                echo(f"  round {spec.round} train {done}/{total} {spec.edge}: {describe(record)}")
         elif done == total or what == "done":
             echo(f"  round {spec.round} train {done}/{total} {what:6} {spec.edge}")
 

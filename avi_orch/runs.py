@@ -22,7 +22,7 @@ import pandas as pd
 from avi_orch.config import check_name
 from avi_orch.graph import AAVI, expected_jobs, option_name
 from avi_orch.learners import LEARNERS
-from avi_orch.progress import progress_printer
+from avi_orch.progress import describe, progress_printer
 from avi_orch.regions import reachable
 from avi_orch.scheduler import InlineExecutor, JobFailed, Scheduler, connect_dask, default_workers, process_pool
 from avi_orch.stages import STAGES
@@ -244,7 +244,7 @@ def run_status(store: Store, run: str) -> str:
         if progress.exists():  # a running train job reports its progress and recent success
             try:
                 p = json.loads(progress.read_text())
-                line += f": {p['done']:,}/{p['total']:,} {p['unit']}, recent success {p['success']:.2f}"
+                line += f": {describe(p)}"
             except (OSError, ValueError, KeyError):
                 pass
         lines.append(line)

@@ -249,7 +249,8 @@ class ARS(Learner):
             if saved:
                 self._save(job, p, prog, rng)
             job.report(lambda: {"unit": "iterations", "done": prog.iteration, "total": cfg.iterations,
-                                "success": float(prog.trace["success"][prog.iteration - 1].mean())}, saved)
+                                "success": float(prog.trace["success"][prog.iteration - 1].mean()),
+                                "distance": float(-prog.trace["closest"][prog.iteration - 1].mean())}, saved)
 
         policy, progress = train_ars(policy, cfg, problem, job.source, job.target, job.starts, rng, progress,
                                      on_iteration, job.stop)

@@ -266,6 +266,13 @@ class TD3Progress:
     def recent_success(self) -> float:
         return float(np.mean(self.successes)) if self.successes else 0.0
 
+    def recent_means(self, n: int = 20) -> dict[str, float | None]:
+        """Mean final distance to the target and critic loss of the last ``n`` episodes (progress reports)."""
+        recent = self.history[-n:]
+        losses = [h["critic_loss"] for h in recent if np.isfinite(h["critic_loss"])]
+        return {"distance": float(np.mean([h["distance"] for h in recent])) if recent else None,
+                "critic_loss": float(np.mean(losses)) if losses else None}
+
 
 def train_td3(agent: TD3, env: EdgeMDP, sample_starts: StartSampler, progress: TD3Progress, warmup: int,
               total: int, on_episode: Callable[[TD3Progress], None] | None = None,
@@ -360,7 +367,7 @@ class TD3Learner(Learner):
                 self._save(job, agent, p)
                 last_checkpoint = p.steps
             job.report(lambda: {"unit": "steps", "done": p.steps, "total": cfg.steps, "episodes": p.episodes,
-                                "success": p.recent_success}, saved)
+                                "success": p.recent_success, **p.recent_means()}, saved)
 
         train_td3(agent, env, job.starts, progress, cfg.warmup if first_round else 0, cfg.steps, on_episode,
                   job.stop)

@@ -123,6 +123,10 @@ def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, mon
     assert spec.checkpoint.with_suffix(".pt").exists() and spec.checkpoint.with_suffix(".replay.npz").exists()
     progress = json.loads(spec.progress_file.read_text())
     assert progress["total"] == 400 and 0 < progress["done"] < 400  # what the coordinator shows per job
+    assert progress["distance"] > 0  # so that a stuck edge shows in `avi-orch status`
+    from avi_orch.progress import describe
+
+    assert "distance to target" in describe(progress) and "recent success" in describe(progress)
     monkeypatch.setattr(TD3Learner, "_save", staticmethod(real_save))
     second = execute(spec)
     assert 200 <= second.meta["resumed_from_step"] < 400

@@ -227,9 +227,11 @@ def test_a_coordinator_that_lost_its_lease_stops_committing(bucket, tmp_path, s3
     fs, lock = s3(s3_env), f"{bucket}/store/{LEASE}"
     with lease.held():
         assert json.loads(fs.cat_file(lock))["token"] == lease.token
-        fs.pipe_file(lock, json.dumps({"host": "h2", "pid": 7, "token": "theirs", "renewed": time.time()}).encode())
+        # another coordinator takes the lease over and keeps it, as its own renewals would: a renewal of ours
+        # that read the lease just before the takeover may land after it once, and is overwritten again
         t0 = time.time()
         while not lease.lost:
+            fs.pipe_file(lock, json.dumps({"host": "h2", "pid": 7, "token": "theirs", "renewed": time.time()}).encode())
             assert time.time() - t0 < 10
             time.sleep(0.05)
         with pytest.raises(StoreError, match=r"lost its lease .* host h2 pid 7"):

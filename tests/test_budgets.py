@@ -1,7 +1,6 @@
 """Adaptive budgets (avi.stop_success): the stop rule, the reallocation, and resume with them on."""
 
 import subprocess
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,7 +14,7 @@ from avi_orch.learners.policy import MLPPolicy
 
 from .conftest import JOBS
 from .learners.test_ars import SCALE, rooms_problem
-from .test_resume import alive, children, cli, job_files, run_cli, wait_for
+from .test_resume import cli, job_files, run_cli, sigkill_coordinator, wait_for
 
 ADAPTIVE = (JOBS / "four_rooms_tiny.toml").read_text().replace(
     "rounds = 3\n", "rounds = 4\nstop_success = 0.8\nstop_window = 60\n", 1)
@@ -82,12 +81,7 @@ def test_adaptive_run_spends_fewer_samples_and_resumes_identically(tmp_path):
     proc = subprocess.Popen(cli("run", task, "--store", store_path, "--name", "a", "--checkpoint-every", "5"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wait_for(lambda: len(job_files(store_path, "a", "train")) >= 4, proc)
-    workers = children(proc.pid)
-    proc.kill()
-    proc.wait()
-    deadline = time.time() + 10
-    while any(alive(w) for w in workers) and time.time() < deadline:
-        time.sleep(0.1)
+    sigkill_coordinator(proc)
     out = run_cli("resume", "a", "--store", store_path)
     assert out.returncode == 0, out.stderr
     resumed = open_store(store_path)

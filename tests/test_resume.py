@@ -80,6 +80,17 @@ def alive(pid):
         return False
 
 
+def sigkill_coordinator(proc):
+    """SIGKILL a running ``avi-orch run`` and give its workers 10 s to go; returns those still alive."""
+    workers = children(proc.pid)
+    proc.kill()
+    proc.wait()
+    deadline = time.time() + 10
+    while any(alive(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.1)
+    return [w for w in workers if alive(w)]
+
+
 @pytest.mark.parametrize("moment", ["train", "estimate", "between-rounds"])
 def test_sigkill_then_resume_gives_identical_tables(tmp_path, reference, moment):
     store = tmp_path / "s"
@@ -91,13 +102,7 @@ def test_sigkill_then_resume_gives_identical_tables(tmp_path, reference, moment)
         wait_for(lambda: len(job_files(store, "r", "estimate")) >= 1, proc)
     else:
         wait_for(lambda: len(job_files(store, "r", "evaluate")) >= 1, proc)
-    workers = children(proc.pid)
-    proc.kill()
-    proc.wait()
-    deadline = time.time() + 10
-    while any(alive(w) for w in workers) and time.time() < deadline:
-        time.sleep(0.1)
-    assert not any(alive(w) for w in workers), "workers outlived a SIGKILLed coordinator"
+    assert not sigkill_coordinator(proc), "workers outlived a SIGKILLed coordinator"
     done_before = set(open_store(store).table("jobs", run="r").query("status == 'done'")["key"])
     out = run_cli("resume", "r", "--store", store)
     assert out.returncode == 0, out.stderr

@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numba import njit
 
+from avi_orch.compiled import call
+
 if TYPE_CHECKING:
     from avi_orch.envs.rooms import RoomsGeometry
     from avi_orch.families.base import TanhMLP
@@ -184,13 +186,13 @@ def option_rollouts(geometry: RoomsGeometry, regions: RegionSet, mlp: TanhMLP, s
     final, steps, final_region = np.empty((b, 2)), np.zeros(b, np.int64), np.empty(b, np.int64)
     crashed, closest = np.zeros(b, np.bool_), np.full(b, -np.inf)
     kernel = _rollout_kernel(tuple(int(n) for n in mlp.sizes))
-    kernel(
+    call(kernel,
         np.ascontiguousarray(mlp.params, dtype=np.float64), mlp.obs_mean, mlp.obs_std, mlp.action_scale,
         np.ascontiguousarray(starts, dtype=np.float64), moves, source, float(centre[0]), float(centre[1]),
         1.0 / geometry.partition, float(geometry.partition), float(geometry.room), float(geometry.door_lo),
         float(geometry.door_hi), geometry.door_down, geometry.door_right, obstacles,
         np.ascontiguousarray(regions._low_p), np.ascontiguousarray(regions._high_p),
         regions.priority.astype(np.int64), trail, on_trail, include_final, final, steps, final_region, crashed,
-        closest)
+        closest, uses=(_legal, _blocked, _locate))
     visited = trail[on_trail] if keep_visited else np.empty((0, 2))
     return final, steps, final_region, crashed, closest, visited

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from avi_orch.compiled import call
+
 
 @njit(cache=True, nogil=True)
 def _fill(rng: np.random.Generator, flat: np.ndarray) -> None:
@@ -22,5 +24,5 @@ def standard_normal(rng: np.random.Generator, out: np.ndarray) -> np.ndarray:
     """Fill the C-contiguous float64 array ``out`` with standard normals from ``rng``, in C order."""
     if out.dtype != np.float64 or not out.flags.c_contiguous:
         raise ValueError("out: a C-contiguous float64 array")
-    _fill(rng, out.reshape(-1))
+    call(_fill, rng, out.reshape(-1))
     return out

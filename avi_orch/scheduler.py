@@ -87,11 +87,30 @@ class InlineExecutor(Executor):
         return future
 
 
+class _WorkerProcess(mp.context.SpawnProcess):
+    """A spawned worker that starts with SIGINT ignored. ``init_worker`` ignores it too, but a Ctrl-C
+    that reached a worker still importing printed a stray traceback; an ignored signal stays ignored
+    across exec, so the child never sees it. (A Ctrl-C in the instant of the spawn itself is lost.)"""
+
+    def start(self) -> None:
+        if threading.current_thread() is not threading.main_thread():  # signal.signal needs the main thread
+            return super().start()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            super().start()
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+
+class _SpawnContext(mp.context.SpawnContext):
+    Process = _WorkerProcess
+
+
 def process_pool(workers: int) -> ProcessPoolExecutor:
     # Children inherit the environment at spawn, before they import numpy.
     for var in THREAD_VARS:
         os.environ[var] = "1"
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=init_worker,
+    return ProcessPoolExecutor(max_workers=workers, mp_context=_SpawnContext(), initializer=init_worker,
                                initargs=(os.getpid(),))
 
 

@@ -37,9 +37,10 @@ lint: install
 bench: install
 	$(BIN)/python bench/rooms_bench.py --store $(STORE)/bench
 
+# PAPER=1: the paper's scale (10 seeds, 30 rounds, 200 iterations; hours, resumable).
 experiments: install
 	$(BIN)/python bench/experiments.py --store $(STORE) --out $(EXP_OUT) --seeds $(EXP_SEEDS) \
-		--rounds $(EXP_ROUNDS) --iterations $(EXP_ITERATIONS)
+		--rounds $(EXP_ROUNDS) --iterations $(EXP_ITERATIONS) $(if $(PAPER),--paper)
 
 clean-store:
 	rm -rf $(STORE)/catalog.sqlite* $(STORE)/objects $(STORE)/runs $(STORE)/tmp $(STORE)/quarantine

@@ -333,13 +333,16 @@ def export(run_name: str, store_path: str, to_dir: str) -> None:
 @store_option
 @click.option("--x", "x_axis", type=click.Choice(["samples", "minutes"]), default="samples", show_default=True)
 @click.option("--y", "y_axis", type=click.Choice(["success", "return"]), default="success", show_default=True)
+@click.option("--bands", type=click.Choice(["std", "paper"]), default="std", show_default=True,
+              help="std: x the mean over runs, band mean ± std; paper: as the paper, x the maximum over runs, "
+                   "band mean ± 0.5 std.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="PNG file to write.")
-def plot(runs_: tuple[str, ...], store_path: str, x_axis: str, y_axis: str, output: str) -> None:
-    """Learning curves of RUN... (runs of one task are averaged, with a mean ± std band)."""
+def plot(runs_: tuple[str, ...], store_path: str, x_axis: str, y_axis: str, bands: str, output: str) -> None:
+    """Learning curves of RUN... (runs of one task are averaged, with a band over them)."""
     from avi_orch.figures import plot_curves
 
     try:
-        data = plot_curves(_store(store_path), list(runs_), output, x_axis, y_axis)
+        data = plot_curves(_store(store_path), list(runs_), output, x_axis, y_axis, bands)
     except (StoreError, ValueError) as exc:
         _fail(str(exc))
     except OSError as exc:

@@ -24,13 +24,20 @@ from avi_orch.tables import table
 
 X_LABELS = {"samples": "environment samples (steps)", "minutes": "wall time (minutes)"}
 Y_COLUMNS = {"success": ("success_rate", "success rate"), "return": ("discounted_return", "discounted return")}
+BANDS = {"std": ("mean", 1.0), "paper": ("max", 0.5)}  # x over runs, band half-width in stds
 
 
-def curve_data(store: Store, runs: list[str], x: str = "samples", y: str = "success") -> pd.DataFrame:
+def curve_data(store: Store, runs: list[str], x: str = "samples", y: str = "success",
+               bands: str = "std") -> pd.DataFrame:
     """Per task and round: mean and std over the task's runs (seeds), truncated to the shortest run.
 
-    A point (0, 0) is prepended to every curve, as in the paper's figures.
+    A point (0, 0) is prepended to every curve, as in the paper's figures. ``bands``: ``"std"``, x is
+    the mean over runs and the band mean ± std; ``"paper"``, as the paper draws them (facts §7.3), x is
+    the maximum over runs and the band mean ± 0.5 std. ``band`` is the band's half-width.
     """
+    if bands not in BANDS:
+        raise ValueError(f"bands: {bands!r} is not one of {', '.join(BANDS)}")
+    x_of, width = BANDS[bands]
     ev = table(store, "evaluations")
     ev = ev[ev.run.isin(runs)]
     missing = sorted(set(runs) - set(ev.run))
@@ -43,28 +50,31 @@ def curve_data(store: Store, runs: list[str], x: str = "samples", y: str = "succ
     for task, group in ev.groupby("task", sort=False):
         last = group.groupby("run").iteration.max().min()
         group = group[group.iteration <= last]
-        rows.append({"task": task, "iteration": 0, "x": 0.0, "y_mean": 0.0, "y_std": 0.0,
+        rows.append({"task": task, "iteration": 0, "x": 0.0, "y_mean": 0.0, "y_std": 0.0, "band": 0.0,
                      "n_runs": group.run.nunique()})
         for it, g in group.groupby("iteration"):
-            rows.append({"task": task, "iteration": int(it), "x": float(g[x].mean()), "y_mean": float(g[ycol].mean()),
-                         "y_std": float(g[ycol].std(ddof=0)), "n_runs": len(g)})
+            std = float(g[ycol].std(ddof=0))
+            rows.append({"task": task, "iteration": int(it), "x": float(getattr(g[x], x_of)()),
+                         "y_mean": float(g[ycol].mean()), "y_std": std, "band": width * std, "n_runs": len(g)})
     return pd.DataFrame(rows)
 
 
-def plot_curves(store: Store, runs: list[str], out: str | Path, x: str = "samples", y: str = "success") -> pd.DataFrame:
-    """Learning curves: one line per task, mean ± std over its runs as a band."""
-    data = curve_data(store, runs, x, y)
+def plot_curves(store: Store, runs: list[str], out: str | Path, x: str = "samples", y: str = "success",
+                bands: str = "std") -> pd.DataFrame:
+    """Learning curves: one line per task, the mean over its runs with a band (``curve_data``)."""
+    data = curve_data(store, runs, x, y, bands)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for task, d in data.groupby("task", sort=False):
         line, = ax.plot(d.x, d.y_mean, marker="o", markersize=3, label=f"{task} ({d.n_runs.max()} runs)")
-        low, high = d.y_mean - d.y_std, d.y_mean + d.y_std
+        low, high = d.y_mean - d.band, d.y_mean + d.band
         if y == "success":  # a probability: keep the band inside [0, 1]
             low, high = low.clip(0, 1), high.clip(0, 1)
         ax.fill_between(d.x, low, high, color=line.get_color(), alpha=0.2)
     ax.set_xlabel(X_LABELS[x])
     ax.set_ylabel(Y_COLUMNS[y][1])
     ax.set_ylim(-0.02, 1.02 if y == "success" else None)
-    title = " vs ".join(data.task.unique()) + f": {Y_COLUMNS[y][1]} (mean ± std over runs)"
+    spread = "mean ± std" if bands == "std" else "mean ± 0.5 std, x the max"
+    title = " vs ".join(data.task.unique()) + f": {Y_COLUMNS[y][1]} ({spread} over runs)"
     ax.set_title(textwrap.fill(title, 70), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)

@@ -19,6 +19,7 @@ from typing import Any
 
 import pandas as pd
 
+from avi_orch.baselines.flat import Flat
 from avi_orch.config import check_name
 from avi_orch.graph import AAVI, expected_jobs, option_name
 from avi_orch.learners import LEARNERS
@@ -151,7 +152,8 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
         offset = prepare_run(store, task, run, req.force, origin)
         what = (f"transfer from {req.options_from} with {task.algorithm}" if req.options_from
                 else f"{task.algorithm}, {task.avi.rounds} rounds")
-        echo(f"run {run}: task {task.name}, seed {task.seed}, {sum(map(len, task.edges))} options "
+        n_options = 1 if task.algorithm == "flat" else sum(map(len, task.edges))
+        echo(f"run {run}: task {task.name}, seed {task.seed}, {n_options} option{'s' * (n_options != 1)} "
              f"({task.learner_kind}), {what}, {('dask ' + req.dask) if req.dask else (n_workers or 'inline')} "
              f"workers, store {store.location}" + (" (resuming)" if offset else ""))
         if req.dask and (link := getattr(factory(), "dashboard", "")):
@@ -159,7 +161,7 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
         scheduler = Scheduler(store, run, factory, clock_offset=offset, on_event=progress_printer(echo, req.tty),
                               job_timeout=req.job_timeout, checkpoint_every=req.checkpoint_every,
                               checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts)
-        graph = AAVI(task, store, scheduler, echo)
+        graph = (Flat if task.algorithm == "flat" else AAVI)(task, store, scheduler, echo)
 
         def disk_full(detail: str) -> DiskFull:
             """A full disk interrupts the run (it is not the job's fault): free what the killed workers left

@@ -25,7 +25,7 @@ from avi_orch.learners import LEARNERS
 from avi_orch.regions import Edges, RegionSet, reachable
 
 TaskError = ConfigError  # the name the rest of the package and its users know
-ALGORITHMS = ("a-avi", "r-avi")
+ALGORITHMS = ("a-avi", "r-avi", "flat")
 TOP_LEVEL = {"name", "seed", "algorithm", "env", "regions", "edges", "learner", "avi", "ravi", "evaluation"}
 
 

@@ -1,16 +1,21 @@
 """Reproduce the paper's rooms comparisons at stated budgets; writes PNGs and a Markdown summary.
 
 Variants (each over the given seeds, each a sweep whose runs interleave on one pool):
-  * A-AVI vs the no-alternation ablation, on 9-Rooms and 16-Rooms;
+  * A-AVI vs the no-alternation ablation vs the flat baseline, on 9-Rooms and 16-Rooms, against samples
+    and against minutes;
   * doorways vs room centres vs full rooms (9-Rooms);
   * random regions (9-Rooms).
 
     python bench/experiments.py --store artifacts --out artifacts/reports --seeds 0-1 --rounds 4 --iterations 100
+    python bench/experiments.py --paper        # the paper's scale: seeds 0-9, 30 rounds, 200 iterations
+
+Runs are keyed like any other, so an interrupted call resumes and the figures share runs by name.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -18,9 +23,11 @@ from pathlib import Path
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
+TIME_FIGURES = {"baselines-9rooms", "baselines-16rooms"}  # also drawn against minutes
+PAPER = {"seeds": "0-9", "rounds": 30, "iterations": 200}  # facts §7.3, §9.1 (the code's 200 iterations)
 FIGURES = {
-    "baselines-9rooms": ["nine_rooms", "nine_rooms_no_alternation"],
-    "baselines-16rooms": ["sixteen_rooms", "sixteen_rooms_no_alternation"],
+    "baselines-9rooms": ["nine_rooms", "nine_rooms_no_alternation", "nine_rooms_flat"],
+    "baselines-16rooms": ["sixteen_rooms", "sixteen_rooms_no_alternation", "sixteen_rooms_flat"],
     "regions-9rooms": ["nine_rooms", "nine_rooms_room_centers", "nine_rooms_full_rooms"],
     "random-9rooms": ["nine_rooms", "nine_rooms_random"],
 }
@@ -31,6 +38,12 @@ def task_file(stem: str, out: Path) -> Path:
     path = ROOT / "jobs" / f"{stem}.toml"
     if path.exists():
         return path
+    if stem.endswith("_flat"):
+        base = task_file(stem.removesuffix("_flat"), out)
+        text = base.read_text().replace('algorithm = "a-avi"', 'algorithm = "flat"')
+        derived = out / f"{stem}.toml"
+        derived.write_text(re.sub(r'^name = "(.*)"', r'name = "\1-flat"', text, count=1, flags=re.M))
+        return derived
     if stem == "sixteen_rooms_no_alternation":
         text = (ROOT / "jobs" / "sixteen_rooms.toml").read_text()
         text = text.replace('name = "sixteen-rooms"', 'name = "sixteen-rooms-no-alternation"')
@@ -50,7 +63,14 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--iterations", type=int, default=100, help="ARS iterations per option per round")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--paper", action="store_true", help="the paper's scale: " + ", ".join(
+        f"--{k} {v}" for k, v in PAPER.items()) + " (hours; resumable)")
+    ap.add_argument("--bands", choices=["std", "paper"], default="std",
+                    help="std: mean ± std over seeds; paper: x the max over seeds, mean ± 0.5 std")
     args = ap.parse_args()
+    if args.paper:
+        for k, v in PAPER.items():
+            setattr(args, k, v)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -92,13 +112,14 @@ def main() -> None:
              "per option per round)", "", markdown_table(summary), ""]
     for fig, stems_ in FIGURES.items():
         runs = [r for s in stems_ for r in runs_of[s]]
-        for y in ("success", "return"):
-            png = out / f"{fig}-{y}.png"
-            plot_curves(store, runs, png, "samples", y)
-            lines.append(f"![{fig} {y}]({png.name})")
+        for x in ("samples", "minutes") if fig in TIME_FIGURES else ("samples",):
+            for y in ("success", "return"):
+                png = out / f"{fig}-{y}{'-minutes' if x == 'minutes' else ''}.png"
+                plot_curves(store, runs, png, x, y, args.bands)
+                lines.append(f"![{fig} {y} against {x}]({png.name})")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines[:3 + len(summary) + 2]))
-    print(f"wrote {out}/summary.md and {len(FIGURES) * 2} figures")
+    print(f"wrote {out}/summary.md and {sum(1 for line in lines if line.startswith('!['))} figures")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Figures come from the store: the plotted points are the table's numbers."""
 
 import matplotlib.image as mpimg
+import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
@@ -43,6 +44,12 @@ def test_curves_plot_the_evaluations_table(tiny_store, tmp_path):
     assert (data.n_runs[data.iteration > 0] == 2).all() and data.task.unique().tolist() == ["four-rooms-tiny"]
     minutes = plot_curves(store, runs, tmp_path / "m.png", x="minutes", y="return")
     assert minutes.x.max() == pytest.approx(ev[ev.run.isin(runs) & (ev.iteration == 3)].wall_seconds.mean() / 60)
+    paper = plot_curves(store, runs, tmp_path / "p.png", bands="paper")  # facts §7.3: x the max, ± 0.5 std
+    per_round_max = ev[ev.run.isin(runs)].groupby("iteration").samples.max()
+    pd.testing.assert_series_equal(paper[paper.iteration > 0].set_index("iteration").x, per_round_max.astype(float),
+                                   check_names=False)
+    np.testing.assert_allclose(paper.band, 0.5 * paper.y_std)
+    assert (per_round_max.to_numpy() > per_round.x.to_numpy()).any()  # the seeds' sample counts differ
 
 
 def test_map_shows_the_stored_plan_and_distribution(tiny_store, tmp_path):

@@ -205,7 +205,7 @@ class Family(ABC):
 
     name: ClassVar[str]
     default_learner: ClassVar[str]
-    algorithms: ClassVar[tuple[str, ...]] = ("a-avi", "r-avi")
+    algorithms: ClassVar[tuple[str, ...]] = ("a-avi", "r-avi", "flat")
     map_module: ClassVar[str]  # module with ``draw_background(ax, env)`` for ``avi-orch show`` (matplotlib)
 
     @abstractmethod

@@ -1,6 +1,7 @@
 """Stage ``plan``: value iteration on the estimated ADP and the greedy high-level policy (facts §4.4);
 with ``method = "robust"``, R-AVI's robust value iteration on the bounds, the conservative policy and
-Theorem 3.1's guarantee (facts §5.2-5.3)."""
+Theorem 3.1's guarantee (facts §5.2-5.3); with ``method = "flat"`` (the flat baseline's one option
+from the initial region to the goal), the plan that takes it, without an ADP."""
 
 from __future__ import annotations
 
@@ -19,6 +20,11 @@ def run(spec: JobSpec) -> StageOutput:
     cfg = spec.config
     problem = problem_of(spec)
     names = problem.regions.names
+    if cfg.get("method") == "flat":  # nothing was estimated: no value
+        policy = np.array([0 if out else -1 for out in problem.edges] + [-1])  # the last: the "none" sink
+        path = plan_path(policy, problem.edges, problem.regions.initial)
+        return StageOutput(plan_frame(spec, problem, np.full(len(names) + 1, np.nan), policy, path, 0),
+                           {"samples": 0})
     frame = load(spec.root, spec.inputs["adp"])
     if cfg.get("method") == "robust":
         bounds = ADPBounds.from_frame(frame, names, problem.edges)

@@ -232,7 +232,7 @@ class Budgets:
 
 
 def expected_jobs(task: Task) -> int:
-    if task.algorithm == "flat":
+    if task.algorithm in ("flat", "spectrl"):
         return 3 * task.avi.rounds  # train, plan, evaluate
     per_round = sum(map(len, task.edges)) + 3 + int(task.avi.alternation)  # train…, estimate, plan, (collect), evaluate
     return per_round * task.avi.rounds

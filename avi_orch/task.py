@@ -13,19 +13,20 @@ import copy
 import hashlib
 import json
 import tomllib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import tomli_w
 
+from avi_orch.baselines.specs import spec_of
 from avi_orch.config import ConfigError, as_table, build, check_keys, check_name, check_number, setting
 from avi_orch.families import FAMILIES
 from avi_orch.learners import LEARNERS
 from avi_orch.regions import Edges, RegionSet, reachable
 
 TaskError = ConfigError  # the name the rest of the package and its users know
-ALGORITHMS = ("a-avi", "r-avi", "flat")
+ALGORITHMS = ("a-avi", "r-avi", "flat", "spectrl")
 TOP_LEVEL = {"name", "seed", "algorithm", "env", "regions", "edges", "learner", "avi", "ravi", "evaluation"}
 
 
@@ -148,11 +149,16 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
         raise TaskError(f"edges: no path from the initial region {regions.names[regions.initial]} to the goal "
                         f"{regions.names[regions.goal]}; add edges")
     learner_raw = dict(as_table(raw.get("learner", {}), "learner."))
-    learner_kind = learner_raw.pop("kind", family.default_learner)
+    learner_kind = learner_raw.pop("kind", "spectrl" if algorithm == "spectrl" else family.default_learner)
     if not isinstance(learner_kind, str) or learner_kind not in LEARNERS.available():
         raise TaskError(f"learner.kind: unknown learner {learner_kind!r}; choose one of "
                         + ", ".join(f'"{k}"' for k in LEARNERS.available()))
+    if (algorithm == "spectrl") != (learner_kind == "spectrl"):  # SpectRL learns the product MDP, not options
+        raise TaskError("learner.kind: \"spectrl\" goes with algorithm = \"spectrl\" and only with it; "
+                        + ("remove learner.kind" if algorithm == "spectrl" else f"choose {family.default_learner!r}"))
     learner = build(LEARNERS.get(learner_kind).config, learner_raw, "learner.")
+    if learner_kind == "spectrl":  # the reference's spec of a built-in layout, made explicit (job identity)
+        learner = replace(learner, spec=spec_of(learner.spec, getattr(section.env.layout, "name", None)))
     return Task(name=name, seed=seed, algorithm=algorithm, family=kind, env=section.env, regions=regions,
                 edges=edges, horizon=section.horizon, option_horizon=section.option_horizon, gamma=section.gamma,
                 learner_kind=learner_kind, learner=learner,

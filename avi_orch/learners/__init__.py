@@ -10,4 +10,5 @@ from avi_orch.plugins import Registry
 LEARNERS: Registry[Learner] = Registry("avi_orch.learners", {
     "ars": "avi_orch.learners.ars:ARS",
     "td3": "avi_orch.learners.td3:TD3Learner",
+    "spectrl": "avi_orch.baselines.spectrl:SpectRL",  # with algorithm = "spectrl" only
 })

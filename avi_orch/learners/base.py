@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from avi_orch.families.base import Actor, Problem, StartSampler
+from avi_orch.families.base import Actor, Problem, StartSampler, TaskRollouts
 
 
 @dataclass(frozen=True)
@@ -90,6 +90,12 @@ class Learner(ABC):
     @abstractmethod
     def actor(self, state: dict[str, Any], problem: Problem) -> Actor:
         """The option as a batched policy, from a state ``train`` returned."""
+
+    def task_rollouts(self, states: list[dict[str, Any]], problem: Problem, starts: np.ndarray,
+                      rng: np.random.Generator) -> TaskRollouts | None:
+        """The final task run by the learner itself, for a policy that keeps its own memory between
+        steps (SpectRL's monitor); None (the default): the family runs the options as actors."""
+        return None
 
     def config_dict(self, config: Any) -> dict[str, Any]:
         """The config as JSON data (part of the train jobs' identities)."""

@@ -8,16 +8,27 @@ import pandas as pd
 
 from avi_orch.families.base import Problem, TaskRollouts
 from avi_orch.planning import plan_path
-from avi_orch.stages.common import JobSpec, StageOutput, actors, load, option_choice, problem_of
+from avi_orch.stages.common import (
+    JobSpec,
+    StageOutput,
+    actors,
+    learner_of,
+    load,
+    option_choice,
+    option_state,
+    problem_of,
+)
 
 
 def run(spec: JobSpec) -> StageOutput:
     problem = problem_of(spec)
     rng = np.random.default_rng(spec.seed)
-    options = actors(spec, problem)
     plan_df = load(spec.root, spec.inputs["plan"])
     starts = problem.initial_starts(problem.regions.initial, spec.config["episodes"], rng)
-    ro = problem.task_rollouts(options, option_choice(problem, plan_df), starts, rng)
+    states = [option_state(spec.root, ref) for ref in spec.inputs["policies"]]
+    ro = learner_of(spec).task_rollouts(states, problem, starts, rng)  # a policy with its own memory (SpectRL)
+    if ro is None:
+        ro = problem.task_rollouts(actors(spec, problem), option_choice(problem, plan_df), starts, rng)
     return StageOutput(evaluation_frame(spec, problem, plan_df, ro), {"samples": 0})
 
 

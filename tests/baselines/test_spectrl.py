@@ -1,0 +1,158 @@
+"""The SpectRL baseline: routes, its monitor on hand-made traces, the shaped objective, and runs."""
+
+import re
+import subprocess
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from avi_orch import open_store
+from avi_orch.baselines.flat import flat_task
+from avi_orch.baselines.specs import REFERENCE_SPECS, parse_routes
+from avi_orch.baselines.spectrl import Monitor
+from avi_orch.task import load_task, parse_task
+
+from ..conftest import JOBS
+from ..test_resume import cli, job_files, run_cli, sigkill_coordinator, wait_for
+
+TINY = JOBS / "four_rooms_spectrl_tiny.toml"
+TWO_ROUTES = "9,4 14,9 | 9,14 14,9"
+
+
+def test_routes_parse_and_bad_ones_say_what_to_write():
+    assert parse_routes(TWO_ROUTES) == [[(9.0, 4.0), (14.0, 9.0)], [(9.0, 14.0), (14.0, 9.0)]]
+    with pytest.raises(ValueError, match=r"route 2: '9;14' is not a point; write x,y"):
+        parse_routes("9,4 | 9;14")
+    with pytest.raises(ValueError, match="route 2 is empty"):
+        parse_routes("9,4 |  ")
+
+
+def test_the_reference_specs_with_q14_fixed():
+    nine = Monitor.from_routes(parse_routes(REFERENCE_SPECS["nine-rooms"]))
+    assert nine.n_states == 1 + 1 + 3 + 4  # (9,4) shared, then 3 + 4 goals per branch (the goal twice)
+    assert nine.final.sum() == 2 and nine.depth.max() == 5
+    sixteen = parse_routes(REFERENCE_SPECS["sixteen-rooms"])
+    assert sixteen[1][-2] == (34.0, 29.0)  # Q14: the reference passed 34.0, 29.0 as goal and err
+    assert Monitor.from_routes(sixteen).n_states == 1 + 2 + 4 + 5  # (9,4) and (19,4) shared
+
+
+def test_monitor_steps_on_a_hand_made_trace():
+    m = Monitor.from_routes(parse_routes(TWO_ROUTES))
+    assert m.n_states == 5 and m.n_choices == 3
+    trace = np.array([[4.0, 9.0], [8.5, 4.2], [12.0, 6.0], [14.2, 9.1]])
+    q, reg = np.array([0]), np.array([1.0])
+    seen = []
+    for s in trace:
+        q, reg = m.step(s[None], q, reg, None, 1.0)  # greedy: move on as soon as a goal is reached
+        seen.append((int(q[0]), round(float(reg[0]), 6)))
+    assert seen == [(0, 1.0), (1, 0.5), (1, 0.5), (2, 0.5)]  # the register: the smallest margin (0.5, 0.8)
+    assert m.final[2] and not m.final[1]
+
+
+def test_the_policy_picks_the_transition_and_the_first_enabled_one_from_there_is_taken():
+    m = Monitor.from_routes(parse_routes(TWO_ROUTES))
+    near_lower = np.array([[9.2, 4.1]])  # inside reach of (9,4) only
+    scores = {"stay": [1.0, 0.0, 0.0], "lower": [0.0, 1.0, 0.0], "upper": [0.0, 0.0, 1.0]}
+    got = {k: int(m.step(near_lower, np.array([0]), np.array([1.0]), np.array([v]), 1.0)[0][0])
+           for k, v in scores.items()}
+    # upper is not enabled; after it, cyclically, comes "stay"
+    assert got == {"stay": 0, "lower": 1, "upper": 0}
+
+
+def test_shaped_objective_values_a_state_by_its_monitor_level_and_nearest_goal():
+    m = Monitor.from_routes(parse_routes(TWO_ROUTES))
+    v = m.shaped(np.array([[4.0, 9.0], [13.0, 8.5]]), np.array([0, 1]), np.array([1.0, 0.5]), 1.0, 7.0)
+    # root: best margin 1 - 5 to either door, 2 levels below a leaf; state 1: min(0.5, 1 - 1) one level below
+    np.testing.assert_allclose(v, [-4.0 - 14.0, 0.0 - 7.0])
+
+
+def test_task_checks_for_spectrl():
+    text = TINY.read_text()
+    assert load_task(TINY).learner.spec == TWO_ROUTES
+    nine = parse_task('name = "n"\nalgorithm = "spectrl"\n[regions]\ninitial = "door(0,0)-(0,1)"\n'
+                      'goal = "door(2,2)-(1,2)"\n')
+    assert nine.learner.spec == REFERENCE_SPECS["nine-rooms"]  # the default, made explicit
+    no_spec = re.escape("learner.spec: no reference spec for layout 'four-rooms'; give the routes")
+    with pytest.raises(ValueError, match=no_spec):
+        parse_task(text.replace('spec = "9,4 14,9 | 9,14 14,9"', ""))
+    pairing = re.escape('learner.kind: "spectrl" goes with algorithm = "spectrl" and only with it')
+    with pytest.raises(ValueError, match=pairing):
+        parse_task(text.replace('algorithm = "spectrl"', 'algorithm = "a-avi"').replace("[learner]",
+                                                                                       '[learner]\nkind = "spectrl"'))
+    with pytest.raises(ValueError, match=r"learner.spec: route 1: '9,x' is not a point"):
+        parse_task(text.replace('spec = "9,4 14,9 | 9,14 14,9"', 'spec = "9,x"'))
+    with pytest.raises(ValueError, match="algorithm: ant tasks support a-avi, flat only"):
+        parse_task((JOBS / "ant_maze_smoke.toml").read_text().replace('algorithm = "a-avi"', 'algorithm = "spectrl"'))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    store = tmp_path_factory.mktemp("spectrl-ref")
+    out = run_cli("run", TINY, "--store", store, "--name", "ref")
+    assert out.returncode == 0, out.stderr
+    return store
+
+
+def test_spectrl_run_learns_through_the_pool_and_fills_the_tables(reference):
+    store = open_store(reference)
+    ev = store.table("evaluations", run="ref")
+    training = store.table("training", run="ref")
+    assert list(ev.iteration) == [1, 2, 3] and ev.estimated_value.isna().all()
+    np.testing.assert_array_equal(ev.samples, training.groupby("round").samples.max().cumsum())
+    # the objective climbs the monitor's levels: the last round's best beats the first iteration's
+    assert training.objective_max.iloc[-20:].max() > training.objective_max.iloc[0]
+    assert set(training.step_size) <= {0.2, 0.1, 0.05}
+
+
+def test_spectrl_run_resumes_after_a_kill_mid_training_with_identical_tables(reference, tmp_path):
+    store = tmp_path / "s"
+    proc = subprocess.Popen(cli("run", TINY, "--store", store, "--name", "r", "--checkpoint-every", "3"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    wait_for(lambda: len(job_files(store, "r", "train")) >= 2, proc)
+    assert not sigkill_coordinator(proc)
+    out = run_cli("resume", "r", "--store", store)
+    assert out.returncode == 0, out.stderr
+    for name in ("evaluations", "training"):
+        got = open_store(store).table(name, run="r").drop(columns=["run", "wall_seconds"], errors="ignore")
+        want = open_store(reference).table(name, run="ref").drop(columns=["run", "wall_seconds"], errors="ignore")
+        pd.testing.assert_frame_equal(got.reset_index(drop=True), want.reset_index(drop=True))
+
+
+def test_spectrl_checkpoint_resume_is_bit_identical(tmp_path, monkeypatch):
+    from avi_orch import stages
+    from avi_orch.baselines.spectrl import SpectRL
+    from avi_orch.stages import JobSpec
+    from avi_orch.store import read_payload
+
+    task = flat_task(load_task(TINY))  # what the spectrl graph's train jobs see
+    config = {"problem": task.problem(), "seed": 0, "source": 0, "target": 1, "round": 1, "start_sampling": "centre",
+              "learner": task.learner_config() | {"iterations": 12}}
+    spec = JobSpec("train", "cd" * 16, "cd" * 16, str(tmp_path), config, {"policy": None, "distribution": None},
+                   "rooms", "spectrl", checkpoint_every=4)
+    (tmp_path / "checkpoints").mkdir()
+    first = stages.execute(spec)
+    assert not first.error, first.error
+    uninterrupted, stats_a = read_payload(tmp_path, first.ref), read_payload(tmp_path, first.companions[0])
+
+    real_save, calls = SpectRL._maybe_save, []
+
+    def save_then_die(self, job, state, rng):
+        saved = real_save(self, job, state, rng)
+        calls.append(saved)
+        if sum(calls) == 2:
+            raise KeyboardInterrupt  # dies right after its checkpoint at iteration 8
+        return saved
+
+    monkeypatch.setattr(SpectRL, "_maybe_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        stages.STAGES["train"].run(spec)
+    monkeypatch.setattr(SpectRL, "_maybe_save", real_save)
+    second = stages.execute(spec)
+    assert second.meta["resumed_from_iteration"] == 8
+    assert second.meta["samples"] == first.meta["samples"]
+    pd.testing.assert_frame_equal(stats_a, read_payload(tmp_path, second.companions[0]))
+    resumed = read_payload(tmp_path, second.ref)
+    assert uninterrupted.keys() == resumed.keys()
+    for k, v in uninterrupted.items():
+        assert np.array_equal(np.asarray(v, float), np.asarray(resumed[k], float), equal_nan=True), k

@@ -54,6 +54,7 @@ import torch
 
 from avi_orch.baselines.specs import parse_routes
 from avi_orch.config import setting
+from avi_orch.families import rooms_kernels
 from avi_orch.families.base import Actor, Problem, TaskRollouts
 from avi_orch.learners.ars import NORMALISERS, ReferenceStats, RunningStats
 from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
@@ -212,6 +213,13 @@ def product_rollouts(problem: Any, monitor: Monitor, policies: MonitorPolicies, 
     """B = len(starts) episodes of the final task with the monitor beside them, all advancing together
     (``err``, ``greedy``, ``bound``: the config's ``err``, ``monitor == "greedy"``, ``local_reward_bound``)."""
     geometry, regions = problem.geometry, problem.regions
+    if getattr(problem, "engine", "numpy") == "compiled":
+        mlp = policies.mlp
+        out = rooms_kernels.product_rollouts(
+            geometry, regions, mlp.sizes, policies.thetas.reshape(len(policies.thetas), -1), mlp.obs_mean,
+            mlp.obs_std, mlp.action_scale, starts, problem.horizon + 1, monitor.goals, monitor.children,
+            monitor.depth, err, bound, greedy, keep_visited, len(starts) if visit_rows is None else visit_rows)
+        return ProductRollouts(*out)
     b = len(starts)
     s = starts.astype(float, copy=True)
     q = np.zeros(b, dtype=np.int64)

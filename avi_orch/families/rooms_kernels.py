@@ -196,3 +196,142 @@ def option_rollouts(geometry: RoomsGeometry, regions: RegionSet, mlp: TanhMLP, s
         closest, uses=(_legal, _blocked, _locate))
     visited = trail[on_trail] if keep_visited else np.empty((0, 2))
     return final, steps, final_region, crashed, closest, visited
+
+
+@cache
+def _product_kernel(sizes: tuple[int, ...], n_choices: int) -> Any:
+    """SpectRL's product rollouts (``baselines.spectrl.product_rollouts``) for monitor-state networks of
+    widths ``sizes`` and ``n_choices`` transition outputs: the final task and its monitor, each rollout
+    to its end. The same arithmetic as the numpy version but the policy's (summed in order, libm's
+    tanh/cos/sin), as for ``_rollout_kernel``; compiled and cached the same way."""
+    n_layers, width = len(sizes) - 1, max(sizes)
+    net = sum(sizes[i] * sizes[i + 1] + sizes[i + 1] for i in range(n_layers))
+
+    @njit(cache=True, nogil=True)
+    def rollouts(params: np.ndarray, obs_mean: np.ndarray, obs_std: np.ndarray, action_scale: np.ndarray,
+                 starts: np.ndarray, moves: int, goal: int, goals: np.ndarray, children: np.ndarray,
+                 depth: np.ndarray, err: float, bound: float, greedy: bool, inv_partition: float,
+                 partition: float, room: float, door_lo: float, door_hi: float, door_down: np.ndarray,
+                 door_right: np.ndarray, obstacles: np.ndarray, low_p: np.ndarray, high_p: np.ndarray,
+                 priority: np.ndarray, trail: np.ndarray, on_trail: np.ndarray, visit_rows: int,
+                 objective: np.ndarray, satisfied: np.ndarray, reached: np.ndarray, crashed: np.ndarray,
+                 steps: np.ndarray) -> None:
+        b = starts.shape[0]
+        max_depth = depth.max()
+        kids = children.shape[1]
+        x, h, out = np.empty(width), np.empty(width), np.empty(sizes[-1])
+        keep = trail.shape[0] > 0
+        for r in range(b):
+            p = params[0] if params.shape[0] == 1 else params[r]
+            s0, s1 = starts[r, 0], starts[r, 1]
+            q, reg, best = 0, err, -np.inf
+            region = _locate(s0, s1, low_p, high_p, priority)
+            over, tail = False, 0
+            while True:  # the episode's moves, then 2 monitor steps on its repeated final state (no move)
+                if over:
+                    if tail == 2:
+                        break
+                    tail += 1
+                elif keep and r < visit_rows:
+                    t = steps[r]
+                    trail[t, r, 0], trail[t, r, 1], trail[t, r, 2] = s0, s1, reg
+                    on_trail[t, r] = True
+                # the policy of monitor state q on (x, y, register)
+                x[0] = (s0 - obs_mean[0]) / obs_std[0]
+                x[1] = (s1 - obs_mean[1]) / obs_std[1]
+                x[2] = (reg - obs_mean[2]) / obs_std[2]
+                k = q * net
+                for layer in range(n_layers):
+                    fan_in, fan_out = sizes[layer], sizes[layer + 1]
+                    for j in range(fan_out):
+                        h[j] = 0.0
+                    for i in range(fan_in):
+                        xi = x[i]
+                        for j in range(fan_out):
+                            h[j] += xi * p[k + j * fan_in + i]
+                    k += fan_in * fan_out
+                    if layer == n_layers - 1:
+                        for j in range(fan_out):
+                            out[j] = math.tanh(h[j] + p[k + j]) * action_scale[j]
+                    else:
+                        for j in range(fan_out):
+                            u = h[j] + p[k + j]
+                            x[j] = 0.0 if u < 0.0 else u
+                    k += fan_out
+                # the monitor reads the state the action is taken in: its shaped value, then a transition
+                n_out = 1
+                value = -np.inf
+                for c in range(kids):
+                    child = children[q, c]
+                    if child < 0:
+                        break
+                    n_out += 1
+                    margin = err - max(abs(goals[child, 0] - s0), abs(goals[child, 1] - s1))
+                    value = max(value, min(reg, margin))
+                best = max(best, value + bound * (depth[q] - max_depth))
+                first = 0
+                if n_out > 1:
+                    if greedy:
+                        first = 1
+                    else:
+                        for c in range(1, n_out):
+                            if out[2 + c] > out[2 + first]:
+                                first = c
+                for i in range(n_out):
+                    cand = (first + i) % n_out
+                    if cand == 0:
+                        break
+                    child = children[q, cand - 1]
+                    margin = err - max(abs(goals[child, 0] - s0), abs(goals[child, 1] - s1))
+                    if margin > 0:
+                        q, reg, best = child, min(reg, margin), -np.inf
+                        break
+                if over:
+                    continue
+                v = out[0]
+                if v < -1.0:
+                    v = -1.0
+                elif v > 1.0:
+                    v = 1.0
+                y0 = s0 + v * math.cos(out[1])
+                y1 = s1 + v * math.sin(out[1])
+                hit = _blocked(s0, s1, y0, y1, inv_partition, partition, room, door_lo, door_hi, door_down,
+                               door_right, obstacles)
+                s0, s1 = y0, y1
+                new_region = _locate(s0, s1, low_p, high_p, priority)
+                steps[r] += 1
+                crashed[r] = hit
+                reached[r] = not hit and new_region == goal and region != goal
+                region = new_region
+                over = hit or reached[r] or steps[r] == moves
+            satisfied[r] = children[q, 0] < 0
+            objective[r] = reg if satisfied[r] else best
+
+    return rollouts
+
+
+def product_rollouts(geometry: RoomsGeometry, regions: RegionSet, sizes: tuple[int, ...], params: np.ndarray,
+                     obs_mean: np.ndarray, obs_std: np.ndarray, action_scale: np.ndarray, starts: np.ndarray,
+                     moves: int, goals: np.ndarray, children: np.ndarray, depth: np.ndarray, err: float,
+                     bound: float, greedy: bool, keep_visited: bool, visit_rows: int) -> tuple[np.ndarray, ...]:
+    """(objective, satisfied, reached, crashed, steps, visited) of SpectRL's product rollouts, visited
+    in the numpy version's order (time-major, live rollouts only)."""
+    b = len(starts)
+    trail = np.empty((moves, b, 3) if keep_visited else (0, b, 3))
+    on_trail = np.zeros(trail.shape[:2], dtype=np.bool_)
+    obstacles = geometry.obstacles if len(geometry.obstacles) else np.zeros((0, 2, 2))
+    objective, satisfied = np.empty(b), np.zeros(b, np.bool_)
+    reached, crashed, steps = np.zeros(b, np.bool_), np.zeros(b, np.bool_), np.zeros(b, np.int64)
+    kernel = _product_kernel(tuple(int(n) for n in sizes), int(children.shape[1]) + 1)
+    call(kernel,
+         np.ascontiguousarray(params, dtype=np.float64), obs_mean, obs_std, action_scale,
+         np.ascontiguousarray(starts, dtype=np.float64), moves, int(regions.goal),
+         np.ascontiguousarray(goals, dtype=np.float64), np.ascontiguousarray(children, dtype=np.int64),
+         np.ascontiguousarray(depth, dtype=np.int64), float(err), float(bound), bool(greedy),
+         1.0 / geometry.partition, float(geometry.partition), float(geometry.room), float(geometry.door_lo),
+         float(geometry.door_hi), geometry.door_down, geometry.door_right, obstacles,
+         np.ascontiguousarray(regions._low_p), np.ascontiguousarray(regions._high_p),
+         regions.priority.astype(np.int64), trail, on_trail, int(visit_rows), objective, satisfied, reached,
+         crashed, steps, uses=(_legal, _blocked, _locate))
+    visited = trail[on_trail] if keep_visited else np.empty((0, 3))
+    return objective, satisfied, reached, crashed, steps, visited

@@ -156,3 +156,33 @@ def test_spectrl_checkpoint_resume_is_bit_identical(tmp_path, monkeypatch):
     assert uninterrupted.keys() == resumed.keys()
     for k, v in uninterrupted.items():
         assert np.array_equal(np.asarray(v, float), np.asarray(resumed[k], float), equal_nan=True), k
+
+
+@pytest.mark.parametrize("greedy", [False, True])
+def test_compiled_product_rollouts_match_the_numpy_ones(greedy):
+    """The kernel (env.engine = "compiled", the default) against the numpy version, with goals near the
+    start so that random policies take transitions of every kind."""
+    from avi_orch.baselines.spectrl import MonitorPolicies, network_size, product_rollouts
+    from avi_orch.families import FAMILIES
+    from avi_orch.learners.policy import MLPPolicy
+
+    monitor = Monitor.from_routes(parse_routes("4,8.4 4.6,9.2 3.7,8.9 | 3.4,9.5 4,10 | 4.5,8.2 5,9"))
+    sizes = (3, 30, 30, 2 + monitor.n_choices)
+    b = 70
+    thetas = np.random.default_rng(0).normal(size=(b, monitor.n_states * network_size(sizes))) * 0.5
+    mlp = MLPPolicy(sizes, np.array([1.0, np.pi / 2] + [1.0] * monitor.n_choices), np.zeros(0),
+                    np.array([10.0, 10.0, 0.5]), np.array([5.0, 5.0, 0.3]))
+    starts = np.random.default_rng(1).uniform([3.5, 8.5], [4.5, 9.5], size=(b, 2))
+    spec = flat_task(parse_task('name = "n"\nalgorithm = "spectrl"\n[regions]\ninitial = "door(0,0)-(0,1)"\n'
+                                'goal = "door(2,2)-(1,2)"\n')).problem()
+    got = {}
+    for engine in ("numpy", "compiled"):
+        problem = FAMILIES.get("rooms").problem(spec | {"engine": engine})
+        got[engine] = product_rollouts(problem, monitor, MonitorPolicies(mlp, monitor.n_states, thetas), starts,
+                                       1.0, greedy, 7.0, keep_visited=True, visit_rows=60)
+    a, c = got["numpy"], got["compiled"]
+    assert 0.1 < a.satisfied.mean() < 0.9 and a.crashed.any()
+    for field in ("satisfied", "reached", "crashed", "steps"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(c, field), err_msg=field)
+    np.testing.assert_allclose(a.objective, c.objective, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.visited, c.visited, rtol=0, atol=1e-9)  # the policy's sums differ in order only

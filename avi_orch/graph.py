@@ -21,7 +21,7 @@ from avi_orch.scheduler import Scheduler
 from avi_orch.stages import STAGES, JobSpec
 from avi_orch.store import ArtifactRef, Store, StoreError
 from avi_orch.tables import table
-from avi_orch.task import Task
+from avi_orch.task import WHOLE_TASK, Task
 
 Echo = Callable[[str], None]
 
@@ -232,7 +232,7 @@ class Budgets:
 
 
 def expected_jobs(task: Task) -> int:
-    if task.algorithm in ("flat", "spectrl"):
+    if task.algorithm in WHOLE_TASK:
         return 3 * task.avi.rounds  # train, plan, evaluate
     per_round = sum(map(len, task.edges)) + 3 + int(task.avi.alternation)  # train…, estimate, plan, (collect), evaluate
     return per_round * task.avi.rounds

@@ -30,7 +30,7 @@ from avi_orch.stages import STAGES
 from avi_orch.store import DiskFull, Store, StoreError, is_disk_full
 from avi_orch.store.locks import file_lock, store_lock
 from avi_orch.store.payloads import NO_SPACE
-from avi_orch.task import Task, TaskError, apply_overrides, parse_task, task_from_dict
+from avi_orch.task import WHOLE_TASK, Task, TaskError, apply_overrides, parse_task, task_from_dict
 
 Echo = Callable[[str], None]
 
@@ -152,7 +152,7 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
         offset = prepare_run(store, task, run, req.force, origin)
         what = (f"transfer from {req.options_from} with {task.algorithm}" if req.options_from
                 else f"{task.algorithm}, {task.avi.rounds} rounds")
-        n_options = 1 if task.algorithm in ("flat", "spectrl") else sum(map(len, task.edges))
+        n_options = 1 if task.algorithm in WHOLE_TASK else sum(map(len, task.edges))
         echo(f"run {run}: task {task.name}, seed {task.seed}, {n_options} option{'s' * (n_options != 1)} "
              f"({task.learner_kind}), {what}, {('dask ' + req.dask) if req.dask else (n_workers or 'inline')} "
              f"workers, store {store.location}" + (" (resuming)" if offset else ""))
@@ -161,7 +161,7 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
         scheduler = Scheduler(store, run, factory, clock_offset=offset, on_event=progress_printer(echo, req.tty),
                               job_timeout=req.job_timeout, checkpoint_every=req.checkpoint_every,
                               checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts)
-        graph = (Flat if task.algorithm in ("flat", "spectrl") else AAVI)(task, store, scheduler, echo)
+        graph = (Flat if task.algorithm in WHOLE_TASK else AAVI)(task, store, scheduler, echo)
 
         def disk_full(detail: str) -> DiskFull:
             """A full disk interrupts the run (it is not the job's fault): free what the killed workers left

@@ -26,7 +26,9 @@ from avi_orch.learners import LEARNERS
 from avi_orch.regions import Edges, RegionSet, reachable
 
 TaskError = ConfigError  # the name the rest of the package and its users know
-ALGORITHMS = ("a-avi", "r-avi", "flat", "spectrl")
+ALGORITHMS = ("a-avi", "r-avi", "flat", "spectrl", "hiro")
+WHOLE_TASK = ("flat", "spectrl", "hiro")  # baselines with one policy for the whole task (baselines.flat's graph)
+OWN_LEARNER = {"spectrl": "spectrl", "hiro": "hiro"}  # baselines that are not options: their learner is theirs
 TOP_LEVEL = {"name", "seed", "algorithm", "env", "regions", "edges", "learner", "avi", "ravi", "evaluation"}
 
 
@@ -149,13 +151,14 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
         raise TaskError(f"edges: no path from the initial region {regions.names[regions.initial]} to the goal "
                         f"{regions.names[regions.goal]}; add edges")
     learner_raw = dict(as_table(raw.get("learner", {}), "learner."))
-    learner_kind = learner_raw.pop("kind", "spectrl" if algorithm == "spectrl" else family.default_learner)
+    learner_kind = learner_raw.pop("kind", OWN_LEARNER.get(algorithm, family.default_learner))
     if not isinstance(learner_kind, str) or learner_kind not in LEARNERS.available():
         raise TaskError(f"learner.kind: unknown learner {learner_kind!r}; choose one of "
                         + ", ".join(f'"{k}"' for k in LEARNERS.available()))
-    if (algorithm == "spectrl") != (learner_kind == "spectrl"):  # SpectRL learns the product MDP, not options
-        raise TaskError("learner.kind: \"spectrl\" goes with algorithm = \"spectrl\" and only with it; "
-                        + ("remove learner.kind" if algorithm == "spectrl" else f"choose {family.default_learner!r}"))
+    for own in OWN_LEARNER.values():  # SpectRL and HIRO learn the whole task, not options
+        if (OWN_LEARNER.get(algorithm) == own) != (learner_kind == own):
+            raise TaskError(f"learner.kind: \"{own}\" goes with algorithm = \"{own}\" and only with it; "
+                            + ("remove learner.kind" if algorithm == own else f"choose {family.default_learner!r}"))
     learner = build(LEARNERS.get(learner_kind).config, learner_raw, "learner.")
     if learner_kind == "spectrl":  # the reference's spec of a built-in layout, made explicit (job identity)
         learner = replace(learner, spec=spec_of(learner.spec, getattr(section.env.layout, "name", None)))
@@ -209,5 +212,5 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
     return out
 
 
-__all__ = ["AVIConfig", "EvalConfig", "RAVIConfig", "Task", "TaskError", "apply_overrides", "load_task",
+__all__ = ["WHOLE_TASK", "AVIConfig", "EvalConfig", "RAVIConfig", "Task", "TaskError", "apply_overrides", "load_task",
            "parse_task", "task_from_dict"]

@@ -200,7 +200,7 @@ class RoomsEdgeEnv(EdgeMDP):
 class RoomsFamily(Family):
     name = "rooms"
     default_learner = "ars"
-    algorithms = ("a-avi", "r-avi", "flat", "spectrl")
+    algorithms = ("a-avi", "r-avi", "flat", "spectrl", "hiro")
     map_module = "avi_orch.families.rooms_map"
 
     def parse(self, raw: dict[str, Any]) -> EnvSection:

@@ -11,4 +11,5 @@ LEARNERS: Registry[Learner] = Registry("avi_orch.learners", {
     "ars": "avi_orch.learners.ars:ARS",
     "td3": "avi_orch.learners.td3:TD3Learner",
     "spectrl": "avi_orch.baselines.spectrl:SpectRL",  # with algorithm = "spectrl" only
+    "hiro": "avi_orch.baselines.hiro:HIRO",  # with algorithm = "hiro" only
 })

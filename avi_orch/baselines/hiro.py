@@ -1,0 +1,328 @@
+"""Baseline ``hiro``: two-level TD3 with relative subgoals and off-policy goal relabelling (Nachum et
+al. 2018), with the settings of the reference's rooms configs (facts §8.2). Rooms only.
+
+Every ``subgoal_every`` steps the high level picks a subgoal g, a displacement in
+``[−subgoal_range, subgoal_range]²`` from the current position; in between the subgoal follows the
+agent, ``g ← s + g − s'``, so it keeps pointing at the same place. The low level acts on (s, g) and
+is rewarded ``−‖s + g − s'‖``; the high level on s, rewarded with the sum of the environment's
+rewards over its steps (``−‖s' − centre(goal)‖`` each step, times ``reward_scale``). Both are TD3
+(``learners.td3.TD3``: twin critics, target smoothing, delayed actor updates), trained as the agent
+goes: the low level every step, the high level every ``subgoal_every`` steps.
+
+Off-policy correction: a high-level transition sampled from replay is relabelled with the
+candidate subgoal (the stored one, the achieved displacement ``s_{t+c} − s_t``, and ``candidates``
+draws around it) under which the current low level was most likely to take the stored actions
+(the smallest squared error of its actions, in units of the action bounds).
+
+The environment is the final task. ``env_variant = "avi"``: avi-orch's rooms (a collision ends the
+episode as a failure); ``"hiro"``: the variant the reference compared on (a blocked move is
+rejected, the state stays, the episode goes on). Success is the task's: the goal region entered
+without a collision within ``horizon + 1`` steps. Every env step counts as a sample.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from avi_orch.config import setting
+from avi_orch.families.base import Actor, Problem, TaskRollouts
+from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
+from avi_orch.learners.td3 import TD3, ReplayBuffer, TD3Config
+from avi_orch.learners.td3 import Actor as TD3Actor
+
+
+@dataclass(frozen=True)
+class HIROConfig:
+    steps: int = setting(50_000, "Counted env steps per round (whole episodes).", gt=0)
+    subgoal_every: int = setting(10, "Env steps between the high level's subgoals (the reference's 10).", gt=0)
+    subgoal_range: float = setting(8.0, "Subgoals are displacements in [−range, range]² (the reference's 8).", gt=0)
+    hidden: tuple[int, int] = setting((30, 30), "Both levels' actor and critic widths (the reference's 30-30).",
+                                      gt=0, length=2)
+    actor_lr: float = setting(1e-4, "Actors' Adam learning rate.", gt=0)
+    critic_lr: float = setting(1e-3, "Critics' Adam learning rate.", gt=0)
+    gamma: float = setting(0.99, "TD discount of both levels.", gt=0, lt=1)
+    tau: float = setting(0.005, "Soft target update rate.", gt=0, le=1)
+    batch_size: int = setting(100, "Minibatch size of both levels.", gt=0)
+    buffer_size: int = setting(200_000, "Replay capacity of each level (transitions; high level: subgoal steps).",
+                               gt=0)
+    action_noise: float = setting(0.1, "Low-level Gaussian exploration, raw action units (the reference's 0.1).",
+                                  gt=0)
+    subgoal_noise: float = setting(1.0, "High-level Gaussian exploration, in subgoal units.", gt=0)
+    target_noise: float = setting(0.2, "Target smoothing noise of both levels, as a fraction of their bounds.", ge=0)
+    target_noise_clip: float = setting(0.5, "Clip of the smoothing noise, as a fraction of the bounds.", ge=0)
+    actor_every: int = setting(2, "Train steps between actor updates (TD3's delay).", gt=0)
+    reward_scale: float = setting(0.1, "Scale of the high level's summed rewards.", gt=0)
+    relabel: bool = setting(True, "Off-policy correction of sampled high-level transitions.")
+    candidates: int = setting(8, "Relabelling: subgoals drawn around the achieved displacement (plus the "
+                                 "stored one and the displacement).", ge=0)
+    env_variant: str = setting("avi", "A collision ends the episode (avi-orch's rooms), or a blocked move is "
+                                      "rejected and the episode goes on (HIRO's rooms).", choices=("avi", "hiro"))
+
+
+class SubgoalBuffer(ReplayBuffer):
+    """High-level replay: (s_t, g_t, scaled reward sum, s_{t+c}, done) plus the segment's low-level
+    states and actions, for relabelling. ``sample`` hands TD3 the relabelled batch."""
+
+    SEGMENT = ("seg_states", "seg_actions", "seg_len")
+    FIELDS = ReplayBuffer.FIELDS + SEGMENT
+
+    def __init__(self, c: int, size: int, relabel: Any) -> None:
+        super().__init__(2, 2, size)
+        self.seg_states = np.zeros((size, c + 1, 2), np.float32)
+        self.seg_actions = np.zeros((size, c, 2), np.float32)
+        self.seg_len = np.zeros(size, np.int64)
+        self.relabel = relabel
+
+    def add_segment(self, obs: np.ndarray, goal: np.ndarray, rew: float, next_obs: np.ndarray, done: bool,
+                    states: np.ndarray, actions: np.ndarray) -> None:
+        i, n = self.ptr, len(actions)
+        self.seg_states[i], self.seg_actions[i] = 0.0, 0.0
+        self.seg_states[i, :n + 1], self.seg_actions[i, :n], self.seg_len[i] = states, actions, n
+        self.add(obs, goal, rew, next_obs, done)
+
+    def sample(self, n: int, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
+        idx = rng.integers(len(self), size=n)
+        act = self.act[idx]
+        if self.relabel is not None:
+            act = self.relabel(self.seg_states[idx], self.seg_actions[idx], self.seg_len[idx], act, rng)
+        return tuple(torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+                     for a in (self.obs[idx], act, self.rew[idx], self.next_obs[idx], self.done[idx]))
+
+
+class Agent:
+    """Both levels and their replay; ``state``/``load_state`` for rounds and checkpoints."""
+
+    def __init__(self, problem: Any, cfg: HIROConfig, seed: int) -> None:
+        self.cfg, self.problem = cfg, problem
+        self.action_bound = np.asarray(problem.action_scale, float)
+        self.subgoal_bound = np.full(2, cfg.subgoal_range)
+        base = TD3Config(hidden=cfg.hidden, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma,
+                         tau=cfg.tau, target_every=2, actor_every=cfg.actor_every, batch_size=cfg.batch_size,
+                         buffer_size=cfg.buffer_size, timeout_terminal=False)
+        lo_cfg = replace(base, exploration_std=cfg.action_noise, target_noise=cfg.target_noise * float(
+            self.action_bound.min()), target_noise_clip=cfg.target_noise_clip * float(self.action_bound.min()))
+        hi_cfg = replace(base, exploration_std=cfg.subgoal_noise, target_noise=cfg.target_noise * cfg.subgoal_range,
+                         target_noise_clip=cfg.target_noise_clip * cfg.subgoal_range)
+        self.lo = TD3(4, 2, self.action_bound, lo_cfg, seed)
+        self.hi = TD3(2, 2, self.subgoal_bound, hi_cfg, seed + 1)
+        self.hi.buffer = SubgoalBuffer(cfg.subgoal_every, cfg.buffer_size, self.relabel if cfg.relabel else None)
+
+    def relabel(self, states: np.ndarray, actions: np.ndarray, lengths: np.ndarray, goals: np.ndarray,
+                rng: np.random.Generator) -> np.ndarray:
+        """The candidate subgoal under which the current low level best reproduces the stored actions."""
+        b, c = actions.shape[:2]
+        achieved = states[np.arange(b), lengths] - states[:, 0]
+        spread = 0.5 * self.cfg.subgoal_range
+        drawn = rng.normal(achieved[:, None], spread, size=(b, self.cfg.candidates, 2))
+        cands = np.clip(np.concatenate([goals[:, None], achieved[:, None], drawn], axis=1),
+                        -self.cfg.subgoal_range, self.cfg.subgoal_range)  # (b, k, 2)
+        k = cands.shape[1]
+        # the subgoal each candidate implies along the segment: g_{i+1} = s_i + g_i - s_{i+1}
+        g = cands[:, :, None, :] + (states[:, None, :1] - states[:, None, :c])  # (b, k, c, 2)
+        obs = np.concatenate([np.broadcast_to(states[:, None, :c], g.shape), g], axis=-1)
+        with torch.no_grad():
+            pred = self.lo.actor(torch.from_numpy(obs.reshape(-1, 4).astype(np.float32))).numpy().reshape(b, k, c, 2)
+        err = (((pred - actions[:, None]) / self.action_bound) ** 2).sum(-1)  # (b, k, c)
+        mask = np.arange(c)[None, None, :] < lengths[:, None, None]
+        best = np.argmax(-(err * mask).sum(-1), axis=1)
+        return cands[np.arange(b), best]
+
+    def state(self) -> dict[str, Any]:
+        return {"lo": self.lo.state(), "hi": self.hi.state()}
+
+    def replay(self) -> dict[str, np.ndarray]:
+        return {f"lo_{k}": v for k, v in self.lo.buffer.state().items()} | {
+            f"hi_{k}": v for k, v in self.hi.buffer.state().items()}
+
+    def load_state(self, state: dict[str, Any], replay: dict[str, np.ndarray] | None, rngs: bool) -> None:
+        self.hi.load_state(state["hi"], None, rngs)
+        self.lo.load_state(state["lo"], None, rngs)  # last: the torch RNG state both saved is the same
+        if replay is not None:
+            self.lo.buffer.load({k[3:]: v for k, v in replay.items() if k.startswith("lo_")})
+            self.hi.buffer.load({k[3:]: v for k, v in replay.items() if k.startswith("hi_")})
+
+
+def _env_step(problem: Any, s: np.ndarray, a: np.ndarray, variant: str) -> tuple[np.ndarray, np.ndarray]:
+    """The rooms move of B states; HIRO's variant keeps a blocked state where it was (no crash)."""
+    s2, blocked = problem.geometry.step(s, a)
+    if variant == "hiro":
+        return np.where(blocked[:, None], s, s2), np.zeros(len(s), dtype=bool)
+    return s2, blocked
+
+
+def episode(agent: Agent, start: np.ndarray, train: bool, counter: list[int] | None = None) -> dict[str, float]:
+    """One final-task episode (exploring and training when ``train``); its statistics."""
+    cfg, problem = agent.cfg, agent.problem
+    regions, centre = problem.regions, problem.regions.centres[problem.regions.goal]
+    s = start.astype(float)
+    region = int(regions.locate(s[None])[0])
+    c = cfg.subgoal_every
+    losses: list[dict[str, float]] = []
+    reached = crashed = False
+    ret, t = 0.0, 0
+    for t in range(problem.horizon + 1):
+        if t % c == 0:
+            goal = agent.hi.act(s, explore=train)
+            seg_start, seg_goal, seg_states, seg_actions, seg_reward = s.copy(), goal.copy(), [s.copy()], [], 0.0
+        a = agent.lo.act(np.concatenate([s, goal]), explore=train)
+        s2, blocked = _env_step(problem, s[None], a[None], cfg.env_variant)
+        s2, crash = s2[0], bool(blocked[0])
+        new_region = int(regions.locate(s2[None])[0])
+        reached = not crash and new_region == regions.goal and region != regions.goal
+        crashed, region = crash, new_region
+        reward = -float(np.linalg.norm(s2 - centre))
+        ret += reward
+        end = crashed or reached or t == problem.horizon
+        next_goal = s + goal - s2
+        if train:
+            counter[0] += 1
+            agent.lo.buffer.add(np.concatenate([s, goal]), a, -float(np.linalg.norm(next_goal)),
+                                np.concatenate([s2, next_goal]), crashed or reached)
+            if len(agent.lo.buffer) >= cfg.batch_size:
+                losses.append(agent.lo.update())
+            seg_states.append(s2.copy())
+            seg_actions.append(a)
+            seg_reward += reward
+            if (t + 1) % c == 0 or end:
+                agent.hi.buffer.add_segment(seg_start, seg_goal, cfg.reward_scale * seg_reward, s2,
+                                            crashed or reached, np.array(seg_states), np.array(seg_actions))
+                if len(agent.hi.buffer) >= cfg.batch_size:
+                    agent.hi.update()
+        s, goal = s2, next_goal
+        if end:
+            break
+    crit = [x["critic_loss"] for x in losses]
+    return {"length": t + 1, "return": ret, "success": float(reached), "crash": float(crashed),
+            "distance": float(np.linalg.norm(s - centre)), "critic_loss": float(np.mean(crit)) if crit else np.nan}
+
+
+class HIRO(Learner):
+    """``learner.kind = "hiro"`` (with ``algorithm = "hiro"``): both levels, their optimisers and their
+    replay (one npz companion, ``replay``) carry over from round to round; a checkpoint (state and
+    replay, tagged with the step) is written between episodes every ``checkpoint_steps`` steps."""
+
+    name = "hiro"
+    budget = "steps"
+    config = HIROConfig
+    carried = ("replay",)
+    prunable = ("replay",)
+
+    def train(self, job: TrainJob) -> TrainOutput:
+        cfg: HIROConfig = job.config
+        problem = job.problem
+        agent = Agent(problem, cfg, int(job.seed.generate_state(1)[0]))
+        restored = self._restore(job, agent)
+        resumed_from = None if restored is None else restored[0]
+        counter, history = [0], []
+        if restored is not None:
+            counter[0], history = restored
+        elif job.previous is not None:  # the agent carries over; this job's RNG streams are its own
+            agent.load_state(job.previous, job.carried["replay"], rngs=False)
+        last = counter[0]
+        while counter[0] < cfg.steps:
+            stats = episode(agent, job.starts(1, agent.lo.rng)[0], True, counter)
+            history.append({"episode": len(history) + 1, "steps": counter[0], **stats})
+            saved = job.checkpoint_steps > 0 and counter[0] - last >= job.checkpoint_steps and counter[0] < cfg.steps
+            if saved:
+                self._save(job, agent, counter[0], history)
+                last = counter[0]
+            recent = history[-20:]
+            record = {"unit": "steps", "done": counter[0], "total": cfg.steps, "episodes": len(history),
+                      "success": float(np.mean([h["success"] for h in recent])),
+                      "distance": float(np.mean([h["distance"] for h in recent]))}
+            job.report(lambda r=record: r, saved)
+        meta: dict[str, Any] = {"samples": counter[0], "used": counter[0], "stopped_early": False,
+                                "episodes": len(history)}
+        if resumed_from is not None:
+            meta["resumed_from_step"] = resumed_from
+        state = agent.state() | {"config": json.dumps({"subgoal_every": cfg.subgoal_every,
+                                                       "subgoal_range": cfg.subgoal_range,
+                                                       "env_variant": cfg.env_variant})}
+        return TrainOutput(state, meta, pd.DataFrame(history), {"replay": agent.replay()})
+
+    def actor(self, state: dict[str, Any], problem: Problem) -> Actor:
+        raise TypeError("a HIRO policy keeps its subgoal between steps: it runs through task_rollouts, "
+                        "not as an option")
+
+    def task_rollouts(self, states: list[dict[str, Any]], problem: Problem, starts: np.ndarray,
+                      rng: np.random.Generator) -> TaskRollouts:
+        """The deterministic two-level policy in the final task, all episodes advancing together."""
+        state, = states
+        saved = json.loads(state["config"])
+        c, variant = int(saved["subgoal_every"]), saved["env_variant"]
+        lo = self._actor(state["lo"]["actor"], problem.action_scale)
+        hi = self._actor(state["hi"]["actor"], np.full(2, float(saved["subgoal_range"])))
+        regions = problem.regions
+        b = len(starts)
+        s = starts.astype(float, copy=True)
+        goal = np.zeros((b, 2))
+        alive, reached, crashed = np.ones(b, bool), np.zeros(b, bool), np.zeros(b, bool)
+        steps = np.zeros(b, np.int64)
+        region = regions.locate(s)
+        for t in range(problem.horizon + 1):
+            live = np.flatnonzero(alive)
+            if t % c == 0:
+                goal[live] = hi(s[live])
+            a = np.clip(lo(np.concatenate([s[live], goal[live]], axis=1)), -problem.action_scale, problem.action_scale)
+            s2, blocked = _env_step(problem, s[live], a, variant)
+            goal[live] = s[live] + goal[live] - s2
+            s[live] = s2
+            steps[live] += 1
+            new_region = regions.locate(s2)
+            crashed[live] = blocked
+            reached[live] = ~blocked & (new_region == regions.goal) & (region[live] != regions.goal)
+            region[live] = new_region
+            alive[live] = ~blocked & ~reached[live]
+            if not alive.any():
+                break
+        return TaskRollouts(reached, steps, crashed)
+
+    @staticmethod
+    def _actor(sd: dict[str, torch.Tensor], bound: np.ndarray) -> Any:
+        """A level's deterministic actor as a batched numpy function."""
+        hidden = (sd["net.0.weight"].shape[0], sd["net.2.weight"].shape[0])
+        net = TD3Actor(sd["net.0.weight"].shape[1], sd["net.4.weight"].shape[0], hidden,
+                       torch.as_tensor(bound, dtype=torch.float32))
+        net.load_state_dict(sd)
+        net.eval()
+
+        def act(x: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                return net(torch.as_tensor(x, dtype=torch.float32)).numpy().astype(float)
+
+        return act
+
+    # ------------------------------------------------------------------ checkpoints
+    @staticmethod
+    def _save(job: TrainJob, agent: Agent, steps: int, history: list[dict[str, float]]) -> None:
+        pt, npz = job.checkpoint_files(".pt", ".replay.npz")
+        save_atomically(npz, lambda f: np.savez(f, **agent.replay(), steps=np.array(steps)))
+        tag = json.dumps({"steps": steps, "history": history})
+        save_atomically(pt, lambda f: torch.save(agent.state() | {"progress": tag}, f))
+
+    @staticmethod
+    def _restore(job: TrainJob, agent: Agent) -> tuple[int, list[dict[str, float]]] | None:
+        if job.checkpoint is None:
+            return None
+        pt, npz = job.checkpoint_files(".pt", ".replay.npz")
+        state = load_checkpoint(pt) if npz.exists() else None
+        if state is None:
+            return None
+        try:
+            tag = json.loads(state.pop("progress"))
+            with np.load(npz, allow_pickle=False) as arrays:
+                replay = dict(arrays)
+            if int(replay.pop("steps")) != tag["steps"]:
+                return None
+            agent.load_state(state, replay, rngs=True)
+        except Exception:
+            pt.unlink(missing_ok=True)
+            npz.unlink(missing_ok=True)
+            return None
+        return tag["steps"], tag["history"]

@@ -84,6 +84,51 @@ def plot_curves(store: Store, runs: list[str], out: str | Path, x: str = "sample
     return data
 
 
+def transfer_data(store: Store, learning_runs: list[str], transfer_runs: list[str], bands: str = "std") -> pd.DataFrame:
+    """Facts §7.3 (d): the first (up to 3) rounds of A-AVI learning a task, and the transfer: 0 at x = 0,
+    then flat at the mean success of the transfer runs (R-AVI with reused options) from their mean
+    sample count on, out to the learning curve's last x."""
+    learning = curve_data(store, learning_runs, "samples", "success", bands)
+    learning = learning[learning.iteration <= 3]
+    ev = table(store, "evaluations")
+    t = ev[ev.run.isin(transfer_runs)]
+    missing = sorted(set(transfer_runs) - set(t.run))
+    if missing:
+        raise ValueError(f"no evaluations for run(s) {', '.join(missing)}; see 'avi-orch runs'")
+    x_t, y_t = float(getattr(t.samples, BANDS[bands][0])()), float(t.success_rate.mean())
+    band = BANDS[bands][1] * float(t.success_rate.std(ddof=0))
+    x_end = max(float(learning.x.max()), x_t)
+    rows = [{"curve": "transfer", "x": 0.0, "y_mean": 0.0, "band": 0.0},
+            {"curve": "transfer", "x": x_t, "y_mean": y_t, "band": band},
+            {"curve": "transfer", "x": x_end, "y_mean": y_t, "band": band}]
+    rows += [{"curve": "learning", "x": r.x, "y_mean": r.y_mean, "band": r.band} for r in learning.itertuples()]
+    return pd.DataFrame(rows)
+
+
+def plot_transfer(store: Store, learning_runs: list[str], transfer_runs: list[str], out: str | Path,
+                  bands: str = "std") -> pd.DataFrame:
+    """The transfer figure (``transfer_data``): success against samples."""
+    data = transfer_data(store, learning_runs, transfer_runs, bands)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    labels = {"learning": f"A-AVI from scratch ({len(learning_runs)} runs)",
+              "transfer": f"R-AVI with reused options ({len(transfer_runs)} runs)"}
+    for curve, d in data.groupby("curve", sort=False):
+        line, = ax.plot(d.x, d.y_mean, marker="o", markersize=3, label=labels[curve],
+                        drawstyle="steps-post" if curve == "transfer" else "default")
+        ax.fill_between(d.x, (d.y_mean - d.band).clip(0, 1), (d.y_mean + d.band).clip(0, 1), color=line.get_color(),
+                        alpha=0.2, step="post" if curve == "transfer" else None)
+    ax.set_xlabel(X_LABELS["samples"])
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("transfer: re-planning with stored options against learning the task", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return data
+
+
 def _short(name: str) -> str:
     return name.replace("door", "d").replace("centre", "c").replace("random", "r")
 

@@ -70,6 +70,11 @@ def gc_lock(store: Store) -> Iterator[Any]:
         yield f
 
 
+def job_graph(task: Task, store: Store, scheduler: Scheduler, echo: Echo) -> AAVI:
+    """The task's rounds of jobs: A-AVI's (R-AVI's), or a whole-task baseline's (``baselines.flat``)."""
+    return (Flat if task.algorithm in WHOLE_TASK else AAVI)(task, store, scheduler, echo)
+
+
 def prepare_run(store: Store, task: Task, run: str, force: bool = False, options_from: str | None = None) -> float:
     """Register a new run or check that an existing one has the same task; returns elapsed seconds."""
     info = store.run_info(run)
@@ -161,7 +166,7 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
         scheduler = Scheduler(store, run, factory, clock_offset=offset, on_event=progress_printer(echo, req.tty),
                               job_timeout=req.job_timeout, checkpoint_every=req.checkpoint_every,
                               checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts)
-        graph = (Flat if task.algorithm in WHOLE_TASK else AAVI)(task, store, scheduler, echo)
+        graph = job_graph(task, store, scheduler, echo)
 
         def disk_full(detail: str) -> DiskFull:
             """A full disk interrupts the run (it is not the job's fault): free what the killed workers left
@@ -354,7 +359,7 @@ def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, ech
             with run_lock(store, run):
                 offset = prepare_run(store, task, run)
                 scheduler = Scheduler(store, run, lambda: executor, clock_offset=offset, owns_executor=False)
-                AAVI(task, store, scheduler, lambda line: echo(f"[{run}] {line}")).run()
+                job_graph(task, store, scheduler, lambda line: echo(f"[{run}] {line}")).run()
                 store.set_status(run, "done")
                 status[run] = "done"
         except Exception as exc:  # reported per run; the other runs go on

@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from avi_orch import open_store
 from avi_orch.cli import main
-from avi_orch.figures import plot_curves, show_map
+from avi_orch.figures import plot_curves, plot_transfer, show_map
 
 from .conftest import JOBS
 
@@ -50,6 +50,33 @@ def test_curves_plot_the_evaluations_table(tiny_store, tmp_path):
                                    check_names=False)
     np.testing.assert_allclose(paper.band, 0.5 * paper.y_std)
     assert (per_round_max.to_numpy() > per_round.x.to_numpy()).any()  # the seeds' sample counts differ
+
+
+def test_transfer_figure_is_the_learning_curve_against_a_step_at_the_transfer_success(tiny_store, tmp_path):
+    obstacle = tmp_path / "tiny_obstacle.toml"
+    obstacle.write_text((JOBS / "four_rooms_tiny.toml").read_text().replace(
+        'name = "four-rooms-tiny"', 'name = "tiny-obstacle"').replace('algorithm = "a-avi"', 'algorithm = "r-avi"'))
+    runner = CliRunner()
+    transfers = []
+    for seed in (0, 1):
+        source = "four-rooms-tiny" if seed == 0 else "four-rooms-tiny-seed1"
+        res = runner.invoke(main, ["plan", str(obstacle), "--options-from", source, "--store", str(tiny_store),
+                                   "--workers", "0", "--name", f"t{seed}"])
+        assert res.exit_code == 0, res.output
+        transfers.append(f"t{seed}")
+    store = open_store(tiny_store)
+    learning = ["four-rooms-tiny", "four-rooms-tiny-seed1"]
+    data = plot_transfer(store, learning, transfers, tmp_path / "t.png")
+    assert not_blank(tmp_path / "t.png")
+    ev = store.table("evaluations")
+    t = ev[ev.run.isin(transfers)]
+    step = data[data.curve == "transfer"]
+    np.testing.assert_allclose(step.x.iloc[:2], [0.0, t.samples.mean()])
+    np.testing.assert_allclose(step.y_mean, [0.0, t.success_rate.mean(), t.success_rate.mean()])
+    curve = data[data.curve == "learning"]
+    assert len(curve) == 4 and curve.x.iloc[-1] == step.x.iloc[-1]  # (0, 0) and 3 rounds; the step reaches its end
+    with pytest.raises(ValueError, match="no evaluations for run"):
+        plot_transfer(store, learning, ["nope"], tmp_path / "x.png")
 
 
 def test_map_shows_the_stored_plan_and_distribution(tiny_store, tmp_path):

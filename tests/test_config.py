@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from avi_orch.baselines.hiro import HIROConfig
 from avi_orch.baselines.spectrl import SpectRLConfig
 from avi_orch.config import ConfigError, build, docs_table
 from avi_orch.families.ant import AntEnvConfig
@@ -17,8 +18,9 @@ from avi_orch.task import AVIConfig, EvalConfig, RAVIConfig
 
 from .conftest import ROOT
 
-SCHEMAS = [(ARSConfig, "learner."), (TD3Config, "learner."), (SpectRLConfig, "learner."), (AVIConfig, "avi."),
-           (RAVIConfig, "ravi."), (EvalConfig, "evaluation."), (AntEnvConfig, "env."), (RoomsEnvConfig, "env.")]
+SCHEMAS = [(ARSConfig, "learner."), (TD3Config, "learner."), (SpectRLConfig, "learner."), (HIROConfig, "learner."),
+           (AVIConfig, "avi."), (RAVIConfig, "ravi."), (EvalConfig, "evaluation."), (AntEnvConfig, "env."),
+           (RoomsEnvConfig, "env.")]
 
 
 @pytest.mark.parametrize(("value", "message"), [

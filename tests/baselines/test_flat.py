@@ -66,7 +66,7 @@ def test_the_flat_option_trains_in_the_final_task():
 def test_algorithm_flat_is_a_task_choice_and_others_are_refused():
     text = (JOBS / "four_rooms_tiny.toml").read_text()
     assert parse_task(text.replace('algorithm = "a-avi"', 'algorithm = "flat"')).algorithm == "flat"
-    unknown = "algorithm: unknown algorithm 'flatt'; choose one of a-avi, r-avi, flat, spectrl"
+    unknown = "algorithm: unknown algorithm 'flatt'; choose one of a-avi, r-avi, flat, spectrl, hiro"
     with pytest.raises(ValueError, match=unknown):
         parse_task(text.replace('algorithm = "a-avi"', 'algorithm = "flatt"'))
 

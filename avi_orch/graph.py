@@ -9,6 +9,7 @@ nothing finished), sharing between runs and option reuse across tasks.
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -128,23 +129,32 @@ class AAVI:
         budgets = Budgets(avi, learner, self.learner.budget, len(self.options))
         work = [0] * len(self.options)  # env steps of each edge's last train job
         evaluation: JobSpec | None = None  # the previous round's, not run yet
+        chunks = avi.train_chunks
         for i in range(1, avi.rounds + 1):
-            train = [
-                self._spec("train", {"source": q, "target": t, "learner": budgets.learner(o),
-                                     "round": i, "start_sampling": avi.start_sampling, **budgets.stop(o)},
-                           self._train_inputs(current[o], distribution), option_name(self.names, q, t), i)
-                for o, (q, _, t) in enumerate(self.options)
-            ]
+            chunk_of: dict[str, tuple[int, int]] = {}  # train job key -> (option, chunk)
+            job = partial(self._train_job, round_=i, distribution=distribution, budgets=budgets, chunk_of=chunk_of)
+            train = [job(o, 1, current[o]) for o in range(len(self.options))]
             order = sorted(range(len(train)), key=lambda o: -work[o])
+            follow = partial(self._next_chunk, job=job, chunk_of=chunk_of, chunks=chunks) if chunks > 1 else None
             # the evaluation goes first: it finishes (and its wall time is taken) as soon as it would alone
-            outcomes = self.scheduler.run_batch(([evaluation] if evaluation else []) + [train[o] for o in order])
-            metas = [{}] * len(train)
-            for o, outcome in zip(order, outcomes[1:] if evaluation else outcomes, strict=True):
-                work[o], metas[o] = int(outcome.meta.get("samples", 0)), outcome.meta
+            outcomes = self.scheduler.run_batch(([evaluation] if evaluation else []) + [train[o] for o in order],
+                                                follow)
+            trained: list[str] = [""] * len(train)
+            metas: list[dict[str, Any]] = [{} for _ in train]
+            work = [0] * len(train)
+            for outcome in outcomes:  # an edge's chunks come in the order they were made: its last is its option
+                if outcome.spec.key in chunk_of:
+                    o = chunk_of[outcome.spec.key][0]
+                    work[o] += int(outcome.meta.get("samples", 0))
+                    metas[o] = _merged(metas[o], outcome.meta)
+                    trained[o] = outcome.spec.key
             samples += self._samples(outcomes)
+            if chunks > 1:  # the round's option of each edge under the edge's own name (transfer, status, show)
+                for key, (q, _, t) in zip(trained, self.options, strict=True):
+                    self.store.add_ref(self.scheduler.run, key, "train", option_name(self.names, q, t), i,
+                                       self.scheduler.wall())
             if evaluation is not None:
                 self._report(evaluation, avi.rounds)
-            trained = [s.key for s in train]
             current = list(trained)
             plan, n = self._estimate_and_plan(trained, distribution, i)
             samples += n
@@ -160,6 +170,30 @@ class AAVI:
             self.scheduler.run_batch([evaluation])
             self._report(evaluation, avi.rounds)
         return table(self.store, "evaluations", run=self.scheduler.run)
+
+    def _train_job(self, o: int, chunk: int, previous: str | None, round_: int, distribution: str | None,
+                   budgets: Budgets, chunk_of: dict[str, tuple[int, int]]) -> JobSpec:
+        """Option o's training in round ``round_`` (its ``chunk``-th piece with ``avi.train_chunks`` > 1),
+        continuing ``previous``."""
+        q, _, t = self.options[o]
+        chunks = self.task.avi.train_chunks
+        config = {"source": q, "target": t, "learner": budgets.learner(o, chunk, chunks), "round": round_,
+                  "start_sampling": self.task.avi.start_sampling, **budgets.stop(o)}
+        if chunks > 1:  # only then: one job per option per round keeps its identity
+            config["chunk"] = [chunk, chunks]
+        label = option_name(self.names, q, t) + (f" [{chunk}/{chunks}]" if chunks > 1 else "")  # one ref per chunk
+        spec = self._spec("train", config, self._train_inputs(previous, distribution), label, round_)
+        chunk_of[spec.key] = (o, chunk)
+        return spec
+
+    @staticmethod
+    def _next_chunk(outcome: Any, job: Callable[..., JobSpec], chunk_of: dict[str, tuple[int, int]],
+                    chunks: int) -> JobSpec | None:
+        """An edge's next chunk of training, as soon as its last one is in (none once it stopped early)."""
+        o, chunk = chunk_of.get(outcome.spec.key, (-1, chunks))
+        if chunk >= chunks or outcome.meta.get("stopped_early"):
+            return None
+        return job(o, chunk + 1, outcome.spec.key)
 
     def _plan_options(self, plan_key: str) -> list[int]:
         """The options the plan walks from the initial region, in order."""
@@ -206,9 +240,12 @@ class Budgets:
         self.prior: list[float | None] = [None] * n_options
         self.pool = 0  # unused budget not granted yet
 
-    def learner(self, o: int) -> dict[str, Any]:
-        """Option o's learner config: the task's, with its granted budget."""
-        return self.config if not self.extra[o] else self.config | {self.field: self.base + self.extra[o]}
+    def learner(self, o: int, chunk: int = 1, chunks: int = 1) -> dict[str, Any]:
+        """Option o's learner config: the task's, with its granted budget (its ``chunk``-th share of
+        ``chunks``: the remainder goes to the first ones)."""
+        total = self.base + self.extra[o]
+        share = total // chunks + (1 if chunk <= total % chunks else 0)
+        return self.config if share == self.base else self.config | {self.field: share}
 
     def stop(self, o: int) -> dict[str, Any]:
         if not self.on:
@@ -231,8 +268,17 @@ class Budgets:
             self.extra[o], self.pool = give, self.pool - give
 
 
+def _merged(total: dict[str, Any], part: dict[str, Any]) -> dict[str, Any]:
+    """An edge's round from its chunks' metas: budget used summed, stopped early if its last chunk did."""
+    if not total:
+        return dict(part)
+    return total | part | {"used": int(total.get("used", 0)) + int(part.get("used", 0)),
+                           "samples": int(total.get("samples", 0)) + int(part.get("samples", 0))}
+
+
 def expected_jobs(task: Task) -> int:
     if task.algorithm in WHOLE_TASK:
         return 3 * task.avi.rounds  # train, plan, evaluate
-    per_round = sum(map(len, task.edges)) + 3 + int(task.avi.alternation)  # train…, estimate, plan, (collect), evaluate
+    per_round = sum(map(len, task.edges)) * task.avi.train_chunks + 3 + int(task.avi.alternation)  # train…, estimate,
+    # plan, (collect), evaluate
     return per_round * task.avi.rounds

@@ -490,27 +490,40 @@ class Scheduler:
             tmp.unlink(missing_ok=True)
             raise
 
-    def run_batch(self, specs: Sequence[JobSpec]) -> list[Outcome]:
-        """Run independent jobs; returns their outcomes in input order (cached ones included)."""
+    def run_batch(self, specs: Sequence[JobSpec],
+                  follow: Callable[[Outcome], JobSpec | None] | None = None) -> list[Outcome]:
+        """Run independent jobs; returns their outcomes in input order (cached ones included).
+
+        ``follow(outcome)`` may name a job that needs that outcome (the next chunk of an edge's
+        training): it is submitted as soon as the outcome is in, so it runs while the batch's other
+        jobs do, and its outcome is returned after the inputs', in the order the jobs were made."""
         outcomes: dict[str, Outcome] = {}
-        pending: list[JobSpec] = []
-        for spec in specs:
-            if (meta := self._cached(spec)) is not None:
+        order, pending = list(specs), []  # order: the inputs, then the followers as they are made
+
+        def take(spec: JobSpec) -> None:
+            """A cached job's outcome (and its followers'), or the job queued to run."""
+            while spec is not None:
+                meta = self._cached(spec)
+                if meta is None:
+                    for ref in _input_refs(spec):
+                        if ref.format == PRUNED:
+                            raise StoreError(f"job {spec.kind} {spec.edge} (round {spec.round}) needs {ref.kind} "
+                                             f"{ref.key}, which 'avi-orch gc --replays' removed; start a new run "
+                                             "(--name) to train from scratch")
+                    spec.checkpoint_every, spec.checkpoint_steps = self.checkpoint_every, self.checkpoint_steps
+                    pending.append(spec)
+                    return
                 outcomes[spec.key] = Outcome(spec, True, meta)
-                self._event("cached", outcomes[spec.key], len(outcomes), len(specs))
-            else:
-                for ref in _input_refs(spec):
-                    if ref.format == PRUNED:
-                        raise StoreError(f"job {spec.kind} {spec.edge} (round {spec.round}) needs {ref.kind} "
-                                         f"{ref.key}, which 'avi-orch gc --replays' removed; start a new run "
-                                         "(--name) to train from scratch")
-                spec.checkpoint_every, spec.checkpoint_steps = self.checkpoint_every, self.checkpoint_steps
-                pending.append(spec)
+                self._event("cached", outcomes[spec.key], len(outcomes), len(order))
+                spec = self._followed(follow, outcomes[spec.key], order)
+
+        for spec in specs:
+            take(spec)
         futures: dict[Future, JobSpec] = {}
         started: dict[str, float] = {}
         try:
-            for spec in pending:
-                self._submit(spec, futures)
+            while pending:
+                self._submit(pending.pop(0), futures)
             while futures:
                 self._write_state(futures, started)
                 done, _ = wait(futures, timeout=1.0, return_when=FIRST_COMPLETED)
@@ -518,7 +531,7 @@ class Scheduler:
                 for fut, spec in futures.items():
                     if spec.key not in started and fut.running():
                         started[spec.key] = now
-                self._poll_progress(futures.values(), len(outcomes), len(specs))
+                self._poll_progress(futures.values(), len(outcomes), len(order))
                 if not done and self.job_timeout:
                     late = [sp for f, sp in futures.items() if now - started.get(sp.key, now) > self.job_timeout]
                     if late:
@@ -545,7 +558,12 @@ class Scheduler:
                         continue
                     self._commit(spec, result)
                     outcomes[spec.key] = Outcome(spec, False, result.meta)
-                    self._event("done", outcomes[spec.key], len(outcomes), len(specs))
+                    self._event("done", outcomes[spec.key], len(outcomes), len(order))
+                    nxt = self._followed(follow, outcomes[spec.key], order)
+                    if nxt is not None:
+                        take(nxt)
+                        while pending:
+                            self._submit(pending.pop(0), futures)
         except KeyboardInterrupt:
             terminate_workers(self.executor)
             for fut, spec in futures.items():
@@ -555,7 +573,15 @@ class Scheduler:
                 else:
                     self._record(spec, None, "interrupted", "interrupted by the user", started.get(spec.key))
             raise
-        return [outcomes[s.key] for s in specs]
+        return [outcomes[s.key] for s in order]
+
+    @staticmethod
+    def _followed(follow: Callable[[Outcome], JobSpec | None] | None, outcome: Outcome,
+                  order: list[JobSpec]) -> JobSpec | None:
+        nxt = follow(outcome) if follow is not None else None
+        if nxt is not None:
+            order.append(nxt)
+        return nxt
 
     def _poll_progress(self, running: Iterable[JobSpec], done: int, total: int) -> None:
         """Report what running jobs wrote to ``progress/<key>.json`` (steps done, recent success)."""

@@ -52,6 +52,10 @@ class AVIConfig:
     stop_window: int = setting(100, "Training rollouts (ARS) or episodes (TD3) the stop rule looks back over.", gt=0)
     reallocate: bool = setting(True, "With `stop_success`: the budget options leave unused goes to options still "
                                      "learning next round, those on the plan first (at most one budget extra each).")
+    train_chunks: int = setting(1, "Split each option's round of training into this many chained jobs, each with "
+                                   "its share of the budget, so that a worker freed by one edge takes up the next "
+                                   "piece of another (more edges than workers keep every core busy); 1: one job "
+                                   "(the paper).", gt=0, le=1000)
     vi_sweeps: int = setting(500, "Value-iteration sweeps.", gt=0)
     vi_tolerance: float = setting(0.0, "Stop value iteration when the sup-norm change is below this "
                                        "(0: always `vi_sweeps`, as the code).", ge=0)

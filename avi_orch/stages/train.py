@@ -32,5 +32,6 @@ def run(spec: JobSpec) -> StageOutput:
                    spec.checkpoint_every, spec.checkpoint_steps, progress_reporter(spec), stop)
     out = learner.train(job)
     remember_option(spec.key, out.state)  # this round's estimate or collect may run in this process
-    stats = out.stats.assign(edge=spec.edge, round=spec.round)
+    chunk = {"chunk": cfg["chunk"][0]} if "chunk" in cfg else {}  # avi.train_chunks: the job's label has it too
+    stats = out.stats.assign(edge=spec.edge.partition(" [")[0], round=spec.round, **chunk)
     return StageOutput(out.state, out.meta, {**out.carried, "training": stats})

@@ -76,11 +76,7 @@ def plot_curves(store: Store, runs: list[str], out: str | Path, x: str = "sample
     spread = "mean ± std" if bands == "std" else "mean ± 0.5 std, x the max"
     title = " vs ".join(data.task.unique()) + f": {Y_COLUMNS[y][1]} ({spread} over runs)"
     ax.set_title(textwrap.fill(title, 70), fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
+    _save(fig, ax, out)
     return data
 
 
@@ -121,12 +117,17 @@ def plot_transfer(store: Store, learning_runs: list[str], transfer_runs: list[st
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title("transfer: re-planning with stored options against learning the task", fontsize=10)
+    _save(fig, ax, out)
+    return data
+
+
+def _save(fig: Any, ax: Any, out: str | Path) -> None:
+    """A curve figure's grid and legend, written to ``out``."""
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
-    return data
 
 
 def _short(name: str) -> str:

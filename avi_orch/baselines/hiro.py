@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from avi_orch.baselines.episodes import Episodes
 from avi_orch.config import setting
 from avi_orch.families.base import Actor, Problem, TaskRollouts
 from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
@@ -258,30 +259,19 @@ class HIRO(Learner):
         c, variant = int(saved["subgoal_every"]), saved["env_variant"]
         lo = self._actor(state["lo"]["actor"], problem.action_scale)
         hi = self._actor(state["hi"]["actor"], np.full(2, float(saved["subgoal_range"])))
-        regions = problem.regions
-        b = len(starts)
-        s = starts.astype(float, copy=True)
-        goal = np.zeros((b, 2))
-        alive, reached, crashed = np.ones(b, bool), np.zeros(b, bool), np.zeros(b, bool)
-        steps = np.zeros(b, np.int64)
-        region = regions.locate(s)
+        episodes = Episodes(problem, starts)
+        s = episodes.s
+        goal = np.zeros((len(starts), 2))
         for t in range(problem.horizon + 1):
-            live = np.flatnonzero(alive)
+            live = episodes.live()
             if t % c == 0:
                 goal[live] = hi(s[live])
             a = np.clip(lo(np.concatenate([s[live], goal[live]], axis=1)), -problem.action_scale, problem.action_scale)
             s2, blocked = _env_step(problem, s[live], a, variant)
             goal[live] = s[live] + goal[live] - s2
-            s[live] = s2
-            steps[live] += 1
-            new_region = regions.locate(s2)
-            crashed[live] = blocked
-            reached[live] = ~blocked & (new_region == regions.goal) & (region[live] != regions.goal)
-            region[live] = new_region
-            alive[live] = ~blocked & ~reached[live]
-            if not alive.any():
+            if not episodes.move(live, s2, blocked):
                 break
-        return TaskRollouts(reached, steps, crashed)
+        return episodes.rollouts()
 
     @staticmethod
     def _actor(sd: dict[str, torch.Tensor], bound: np.ndarray) -> Any:

@@ -52,6 +52,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from avi_orch.baselines.episodes import Episodes
 from avi_orch.baselines.specs import parse_routes
 from avi_orch.config import setting
 from avi_orch.families import rooms_kernels
@@ -221,14 +222,11 @@ def product_rollouts(problem: Any, monitor: Monitor, policies: MonitorPolicies, 
             monitor.depth, err, bound, greedy, keep_visited, len(starts) if visit_rows is None else visit_rows)
         return ProductRollouts(*out)
     b = len(starts)
-    s = starts.astype(float, copy=True)
+    episodes = Episodes(problem, starts)
+    s = episodes.s  # moved in place by ``episodes``
     q = np.zeros(b, dtype=np.int64)
     reg = np.full(b, err)
     best = np.full(b, -np.inf)  # shaped value over the states spent in the current monitor state
-    alive = np.ones(b, dtype=bool)
-    reached, crashed = np.zeros(b, dtype=bool), np.zeros(b, dtype=bool)
-    steps = np.zeros(b, dtype=np.int64)
-    region = regions.locate(s)
     visited = []
 
     def monitor_step(live: np.ndarray, out: np.ndarray) -> None:
@@ -239,28 +237,20 @@ def product_rollouts(problem: Any, monitor: Monitor, policies: MonitorPolicies, 
         q[live] = q2
 
     for _ in range(problem.horizon + 1):
-        live = np.flatnonzero(alive)
+        live = episodes.live()
         obs = np.column_stack([s[live], reg[live]])
         if keep_visited:  # the inputs of the first ``visit_rows`` rollouts (the training ones)
             visited.append(obs if visit_rows is None else obs[live < visit_rows])
         out = policies(obs, q[live], live)
         monitor_step(live, out)  # the monitor reads the state the action is taken in, as the reference
-        s2, blocked = geometry.step(s[live], out[:, :2])
-        s[live] = s2
-        steps[live] += 1
-        new_region = regions.locate(s2)
-        crashed[live] = blocked
-        reached[live] = ~blocked & (new_region == regions.goal) & (region[live] != regions.goal)
-        region[live] = new_region
-        alive[live] = ~blocked & ~reached[live]
-        if not alive.any():
+        if not episodes.move(live, *geometry.step(s[live], out[:, :2])):
             break
     everyone = np.arange(b)
     for _ in range(2):  # the reference's wrapper repeats the final state twice for the monitor
         monitor_step(everyone, policies(np.column_stack([s, reg]), q, everyone))
     final = monitor.final[q]
     objective = np.where(final, reg, best)
-    return ProductRollouts(objective, final, reached, crashed, steps,
+    return ProductRollouts(objective, final, episodes.reached, episodes.crashed, episodes.steps,
                            np.concatenate(visited) if keep_visited else np.empty((0, 3)))
 
 

@@ -54,6 +54,7 @@ def init_worker(parent: int) -> None:
     for var in THREAD_VARS:
         os.environ[var] = "1"
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked since the spawn (_WorkerProcess)
     import torch
 
     torch.set_num_threads(1)
@@ -88,18 +89,17 @@ class InlineExecutor(Executor):
 
 
 class _WorkerProcess(mp.context.SpawnProcess):
-    """A spawned worker that starts with SIGINT ignored. ``init_worker`` ignores it too, but a Ctrl-C
-    that reached a worker still importing printed a stray traceback; an ignored signal stays ignored
-    across exec, so the child never sees it. (A Ctrl-C in the instant of the spawn itself is lost.)"""
+    """A spawned worker that starts with SIGINT blocked: a Ctrl-C that reached a worker still importing
+    printed a stray traceback. The signal mask survives fork and exec, so the child cannot see SIGINT
+    until ``init_worker`` ignores it and unblocks it (a pending one is then discarded). Blocking, not
+    ignoring, in the coordinator: a Ctrl-C during the spawn stays pending there and is handled after."""
 
     def start(self) -> None:
-        if threading.current_thread() is not threading.main_thread():  # signal.signal needs the main thread
-            return super().start()
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             super().start()
         finally:
-            signal.signal(signal.SIGINT, previous)
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 class _SpawnContext(mp.context.SpawnContext):

@@ -168,8 +168,11 @@ def test_second_run_on_the_same_run_is_refused(tmp_path):
 
 def test_ctrl_c_stops_gracefully_and_leaves_no_children(tmp_path):
     store = tmp_path / "s"
+    # As a terminal starts it: SIGINT at its default. A shell that runs pytest in the background (`make
+    # test &` in a script) ignores SIGINT, and children inherit that, so the run would rightly not stop.
     proc = subprocess.Popen(cli("run", TINY, "--store", store, "--name", "r"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     wait_for(lambda: len(job_files(store, "r", "train")) >= 1 and children(proc.pid), proc)
     workers = children(proc.pid)
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole process group

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 
 
-def ours(total: int, warmup: int = 500, train_every: int = 1) -> dict[str, float]:
+def ours(total: int, warmup: int = 500, train_every: int = 1, autograd: bool = False) -> dict[str, float]:
     import torch
 
     from avi_orch.families import FAMILIES
@@ -40,6 +40,8 @@ def ours(total: int, warmup: int = 500, train_every: int = 1) -> dict[str, float
     task = load_task(ROOT / "jobs" / "ant_maze.toml")
     problem = FAMILIES.get(task.family).problem(task.problem())
     agent = TD3(problem.obs_dim, problem.act_dim, problem.action_scale, TD3Config(train_every=train_every), 0)
+    if autograd:  # the same step by autograd: the "before" of the hand-written gradients
+        agent.update = agent.update_autograd  # type: ignore[method-assign]
     env = problem.edge_env(0, 1)
     rng = np.random.default_rng(0)
 
@@ -68,7 +70,8 @@ def ours(total: int, warmup: int = 500, train_every: int = 1) -> dict[str, float
 def throughput(steps: int) -> None:
     import plain_td3
 
-    variants = {"avi-orch": ours, "plain": plain_td3.main, "avi-orch train_every=2": lambda n: ours(n, train_every=2)}
+    variants = {"avi-orch": ours, "avi-orch autograd": lambda n: ours(n, autograd=True), "plain": plain_td3.main,
+                "avi-orch train_every=2": lambda n: ours(n, train_every=2)}
     results: dict[str, list[dict[str, float]]] = {name: [] for name in variants}
     for trial in range(2):
         for name, fn in variants.items():
@@ -77,6 +80,11 @@ def throughput(steps: int) -> None:
             print(f"  trial {trial + 1} {name:22}: {r['steps_per_s']:6.1f} env steps/s, "
                   f"update {r['update_ms']:.2f} ms, env step {r['env_ms']:.3f} ms", flush=True)
     mean = {name: float(np.mean([r["steps_per_s"] for r in rs])) for name, rs in results.items()}
+    update = {name: float(np.mean([r["update_ms"] for r in rs])) for name, rs in results.items()}
+    print(f"TD3 update on one core: hand-written {update['avi-orch']:.2f} ms, autograd "
+          f"{update['avi-orch autograd']:.2f} ms, plain loop {update['plain']:.2f} ms; hand-written / plain "
+          f"{update['avi-orch'] / update['plain']:.2f}, hand-written / autograd "
+          f"{update['avi-orch'] / update['avi-orch autograd']:.2f}")
     print(f"TD3 env steps/s on one core (300-300, batch 100): avi-orch {mean['avi-orch']:.1f} "
           f"(= updates/s), plain {mean['plain']:.1f} (= updates/s), ratio {mean['avi-orch'] / mean['plain']:.2f}x; "
           f"with the paper's one update per 2 env steps {mean['avi-orch train_every=2']:.1f} "

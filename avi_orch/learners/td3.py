@@ -20,9 +20,14 @@ target (``timeout_terminal = false``); the reference's behaviour is
 
 Speed (measured in bench/ant_bench.py against bench/plain_td3.py): both critics
 as one module with stacked weights (one batched matmul per layer, one optimiser
-step), fused Adam, the critic's parameters frozen while the actor's loss
-backpropagates through it, and one foreach lerp for the target networks. The env step (one mujoco
-rollout call) is ~4% of a training step; the update is the cost.
+step), gradients written by hand into preallocated buffers (``_Backprop``; the
+actor's loss reaches the action through critic 1 without critic weight
+gradients), one call of the fused Adam kernel per optimiser (``adam_step``) and
+one foreach lerp for the target networks. One update at the ant's sizes is then
+0.66 of the plain loop's and 0.86 of the same step by autograd
+(``update_autograd``); about three quarters of it is the matmuls themselves, at
+this CPU's fp32 rate. The env step (one mujoco call) is about a tenth of a
+training step.
 """
 
 from __future__ import annotations
@@ -111,6 +116,88 @@ class TwinCritic(nn.Module):
         return torch.addmm(self.b3[0], h, self.w3[0]).squeeze(-1)
 
 
+def adam_step(opt: torch.optim.Adam) -> None:
+    """``opt.step()`` for a fused single-group Adam, by one call of its kernel: the same arithmetic on
+    the same state tensors (so ``state_dict`` is unchanged), without ``Optimizer.step``'s per-call
+    bookkeeping (about 0.25 ms, a twentieth of a TD3 update). The first step, which creates the
+    state, goes through ``opt.step()``."""
+    (group,) = opt.param_groups
+    params = group["params"]
+    states = [opt.state.get(p) for p in params]
+    if not all(states):
+        opt.step()
+        return
+    steps = [st["step"] for st in states]
+    torch._foreach_add_(steps, 1)
+    beta1, beta2 = group["betas"]
+    torch._fused_adam_(params, [p.grad for p in params], [st["exp_avg"] for st in states],
+                       [st["exp_avg_sq"] for st in states], [], steps, amsgrad=False, lr=group["lr"], beta1=beta1,
+                       beta2=beta2, weight_decay=group["weight_decay"], eps=group["eps"], maximize=False,
+                       grad_scale=None, found_inf=None)
+
+
+class _Backprop:
+    """Hand-written gradients of TD3's two losses into preallocated ``.grad`` buffers.
+
+    Autograd's graph building and its per-op bookkeeping cost as much as the matmuls at these sizes
+    (batch 100, 300-300). Here each layer is one (batched) matmul forward and two backward, ReLU's
+    backward is ``threshold_backward`` on the saved activation, and every result goes into a buffer
+    allocated once. The actor's loss backpropagates through the first critic to the action only:
+    no critic weight gradient is formed. The parameters' ``.grad`` are these buffers for good, so
+    the optimisers' ``zero_grad`` must never set them to None (``update_autograd`` zeroes them in
+    place, and autograd then accumulates into them).
+    """
+
+    def __init__(self, actor: Actor, critics: TwinCritic) -> None:
+        self.pi, self.q = actor, critics
+        for p in (*actor.parameters(), *critics.parameters()):
+            p.grad = torch.zeros_like(p)
+
+    def critic_grads(self, obs: torch.Tensor, act: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        """Both critics' summed mean Huber loss (δ = 1) and its gradients."""
+        c, n = self.q, obs.shape[0]
+        obs2, act2 = obs.expand(2, *obs.shape), act.expand(2, *act.shape)
+        h1 = torch.baddbmm(c.b1, obs2, c.w1).relu_()
+        h2 = torch.baddbmm(c.b2, h1, c.w2h).baddbmm_(act2, c.w2a).relu_()
+        q = torch.baddbmm(c.b3, h2, c.w3)  # (2, B, 1)
+        err = q - target.view(1, n, 1)
+        g3 = err.clamp(-1.0, 1.0).div_(n)  # d loss / d q
+        loss = torch.where(err.abs() <= 1.0, 0.5 * err * err, err.abs() - 0.5).sum() / n
+        torch.bmm(h2.transpose(1, 2), g3, out=c.w3.grad)
+        torch.sum(g3, 1, keepdim=True, out=c.b3.grad)
+        g2 = torch.ops.aten.threshold_backward(torch.bmm(g3, c.w3.transpose(1, 2)), h2, 0)
+        torch.bmm(h1.transpose(1, 2), g2, out=c.w2h.grad)
+        torch.bmm(act2.transpose(1, 2), g2, out=c.w2a.grad)
+        torch.sum(g2, 1, keepdim=True, out=c.b2.grad)
+        g1 = torch.ops.aten.threshold_backward(torch.bmm(g2, c.w2h.transpose(1, 2)), h1, 0)
+        torch.bmm(obs2.transpose(1, 2), g1, out=c.w1.grad)
+        torch.sum(g1, 1, keepdim=True, out=c.b1.grad)
+        return {"critic_loss": float(loss), "q": float(q[0].mean())}
+
+    def actor_grads(self, obs: torch.Tensor) -> float:
+        """The actor's loss −mean Q1(s, π(s)) and the actor's gradients (through critic 1's action input)."""
+        (l1, _, l2, _, l3, _), c, n = self.pi.net, self.q, obs.shape[0]
+        bound = self.pi.bound
+        a1 = torch.addmm(l1.bias, obs, l1.weight.t()).relu_()
+        a2 = torch.addmm(l2.bias, a1, l2.weight.t()).relu_()
+        tanh = torch.addmm(l3.bias, a2, l3.weight.t()).tanh_()
+        act = tanh * bound
+        h1 = torch.addmm(c.b1[0], obs, c.w1[0]).relu_()
+        h2 = torch.addmm(c.b2[0], h1, c.w2h[0]).addmm_(act, c.w2a[0]).relu_()
+        loss = -float(torch.addmm(c.b3[0], h2, c.w3[0]).mean())
+        g2 = torch.ops.aten.threshold_backward(c.w3[0].t().expand(n, -1) * (-1.0 / n), h2, 0)
+        g_pre = (g2 @ c.w2a[0].t()).mul_(bound).mul_(1.0 - tanh * tanh)  # through × bound and tanh
+        torch.mm(g_pre.t(), a2, out=l3.weight.grad)
+        torch.sum(g_pre, 0, out=l3.bias.grad)
+        g_a2 = torch.ops.aten.threshold_backward(g_pre @ l3.weight, a2, 0)
+        torch.mm(g_a2.t(), a1, out=l2.weight.grad)
+        torch.sum(g_a2, 0, out=l2.bias.grad)
+        g_a1 = torch.ops.aten.threshold_backward(g_a2 @ l2.weight, a1, 0)
+        torch.mm(g_a1.t(), obs, out=l1.weight.grad)
+        torch.sum(g_a1, 0, out=l1.bias.grad)
+        return loss
+
+
 class ReplayBuffer:
     """Uniform replay in preallocated numpy arrays (no pickles: its state is plain arrays)."""
 
@@ -173,6 +260,7 @@ class TD3:
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=config.critic_lr, fused=True)
         self.buffer = ReplayBuffer(obs_dim, act_dim, config.buffer_size)
         self.train_steps = 0
+        self._backprop = _Backprop(self.actor, self.critics)
 
     def act(self, obs: np.ndarray, explore: bool) -> np.ndarray:
         with torch.no_grad():
@@ -182,17 +270,41 @@ class TD3:
         return np.clip(a, -self.bound, self.bound)
 
     def update(self) -> dict[str, float]:
+        """One TD3 train step with hand-written gradients (``_Backprop``): the same losses, targets and
+        Adam steps as ``update_autograd``, without building a graph; equal to it up to float rounding
+        (tested)."""
         cfg = self.config
         obs, act, rew, next_obs, done = self.buffer.sample(cfg.batch_size, self.rng)
         with torch.no_grad():
-            noise = (torch.randn_like(act) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
-            next_act = torch.clamp(self.actor_target(next_obs) + noise, -self.bound_t, self.bound_t)
-            target_q = self.critics_target(next_obs, next_act).amin(0)
-            target = rew + cfg.gamma * (1.0 - done) * target_q  # done: see timeout_terminal (Q17)
+            target = self._td_target(rew, next_obs, done, act)
+            out = self._backprop.critic_grads(obs, act, target)
+            adam_step(self.critic_opt)
+            self.train_steps += 1
+            if self.train_steps % cfg.actor_every == 0:
+                out["actor_loss"] = self._backprop.actor_grads(obs)
+                adam_step(self.actor_opt)
+            if self.train_steps % cfg.target_every == 0:
+                torch._foreach_lerp_(self._target_params, self._online_params, cfg.tau)
+        return out
+
+    def _td_target(self, rew: torch.Tensor, next_obs: torch.Tensor, done: torch.Tensor,
+                   act: torch.Tensor) -> torch.Tensor:
+        cfg = self.config
+        noise = (torch.randn_like(act) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+        next_act = torch.clamp(self.actor_target(next_obs) + noise, -self.bound_t, self.bound_t)
+        target_q = self.critics_target(next_obs, next_act).amin(0)
+        return rew + cfg.gamma * (1.0 - done) * target_q  # done: see timeout_terminal (Q17)
+
+    def update_autograd(self) -> dict[str, float]:
+        """The same train step by autograd: the reference for ``update``'s gradients (tests, benchmarks)."""
+        cfg = self.config
+        obs, act, rew, next_obs, done = self.buffer.sample(cfg.batch_size, self.rng)
+        with torch.no_grad():
+            target = self._td_target(rew, next_obs, done, act)
         q = self.critics(obs, act)
         # the sum of both critics' mean Huber losses
         critic_loss = nn.functional.huber_loss(q, target.expand_as(q), reduction="sum") / q.shape[1]
-        self.critic_opt.zero_grad(set_to_none=True)
+        self.critic_opt.zero_grad(set_to_none=False)
         critic_loss.backward()
         self.critic_opt.step()
         out = {"critic_loss": float(critic_loss.detach()), "q": float(q[0].detach().mean())}
@@ -200,7 +312,7 @@ class TD3:
         if self.train_steps % cfg.actor_every == 0:
             self.critics.requires_grad_(False)  # the actor's loss needs no critic weight gradients
             actor_loss = -self.critics.first(obs, self.actor(obs)).mean()
-            self.actor_opt.zero_grad(set_to_none=True)
+            self.actor_opt.zero_grad(set_to_none=False)
             actor_loss.backward()
             self.actor_opt.step()
             self.critics.requires_grad_(True)

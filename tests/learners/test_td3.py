@@ -107,3 +107,54 @@ def test_twin_critic_is_two_reference_critics():
     torch.testing.assert_close(twin.first(obs, act), q[0])
     bound = 1 / (7 + 3) ** 0.5  # nn.Linear's init on the joint layer's fan-in
     assert twin.w2h.abs().max() <= bound and twin.w2a.abs().max() <= bound
+
+
+def test_hand_written_gradients_equal_autograd_step_for_step():
+    """``update`` (hand-written backprop) and ``update_autograd`` give the same gradients, losses and
+    weights over many steps, Huber's linear branch and the actor's tanh saturation included."""
+    import copy
+
+    cfg = TD3Config(hidden=(16, 12), batch_size=32, buffer_size=500, exploration_std=3.0)
+    rng = np.random.default_rng(1)
+    bound = np.array([2.0, 0.5, 1.0])
+    manual = TD3(5, 3, bound, cfg, 0)
+    for _ in range(200):  # rewards far from Q, so some TD errors exceed Huber's δ = 1
+        manual.buffer.add(rng.normal(size=5), rng.uniform(-bound, bound), rng.normal(scale=5), rng.normal(size=5),
+                          bool(rng.random() < 0.2))
+    auto = copy.deepcopy(manual)
+    auto._backprop = None  # the deep copy's grad buffers stay attached to its own parameters
+    for step in range(30):
+        torch.manual_seed(step)
+        out_m = manual.update()
+        torch.manual_seed(step)
+        out_a = auto.update_autograd()
+        assert out_m.keys() == out_a.keys()
+        for k in out_m:
+            assert abs(out_m[k] - out_a[k]) <= 1e-5 * max(1.0, abs(out_a[k])), (step, k)
+        for (name, pm), pa in zip(manual.actor.named_parameters(), auto.actor.parameters(), strict=True):
+            torch.testing.assert_close(pm.grad, pa.grad, rtol=1e-5, atol=1e-6, msg=f"actor {name}, step {step}")
+        for (name, pm), pa in zip(manual.critics.named_parameters(), auto.critics.parameters(), strict=True):
+            torch.testing.assert_close(pm.grad, pa.grad, rtol=1e-5, atol=1e-6, msg=f"critic {name}, step {step}")
+    for pm, pa in zip(manual._online_params + manual._target_params, auto._online_params + auto._target_params,
+                      strict=True):
+        torch.testing.assert_close(pm, pa, rtol=1e-4, atol=1e-5)
+    assert manual.train_steps == auto.train_steps == 30
+
+
+def test_adam_step_is_the_optimizers_step_bit_for_bit():
+    from avi_orch.learners.td3 import adam_step
+
+    torch.manual_seed(0)
+    nets = [torch.nn.Linear(4, 3) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    opts = [torch.optim.Adam(n.parameters(), lr=1e-2, fused=True) for n in nets]
+    for _ in range(5):
+        x = torch.randn(8, 4)
+        for n, opt, stepper in zip(nets, opts, (lambda o: o.step(), adam_step), strict=True):
+            opt.zero_grad()
+            n(x).square().sum().backward()
+            stepper(opt)
+    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
+        assert torch.equal(a, b)
+    sa, sb = opts[0].state_dict()["state"], opts[1].state_dict()["state"]
+    assert all(torch.equal(sa[i][k], sb[i][k]) for i in sa for k in sa[i])

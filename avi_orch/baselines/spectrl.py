@@ -57,7 +57,7 @@ from avi_orch.baselines.specs import parse_routes
 from avi_orch.config import setting
 from avi_orch.families import rooms_kernels
 from avi_orch.families.base import Actor, Problem, TaskRollouts
-from avi_orch.learners.ars import NORMALISERS, ReferenceStats, RunningStats
+from avi_orch.learners.ars import NORMALISERS, ReferenceStats, RunningStats, ars_update
 from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
 from avi_orch.learners.policy import MLPPolicy
 from avi_orch.learners.sampling import standard_normal
@@ -320,11 +320,8 @@ class SpectRL(Learner):
                                   keep_visited=stats is not None, visit_rows=2 * n)
             test = self._tested(state, theta, mlp, ro.objective[2 * n:], ro.satisfied[2 * n:], cfg) if test_rows \
                 else (np.nan, np.nan)
-            r_plus, r_minus = ro.objective[:n], ro.objective[n:2 * n]
-            keep = np.argsort(-np.maximum(r_plus, r_minus), kind="stable")[:b]
-            sigma = np.concatenate([r_plus[keep], r_minus[keep]]).std()
-            theta = theta + float(state["alpha"]) * cfg.noise / (b * sigma + 1e-8) * (
-                (r_plus[keep] - r_minus[keep]) @ delta[keep])
+            theta = theta + ars_update(delta, ro.objective[:n], ro.objective[n:2 * n], b,
+                                       float(state["alpha"]) * cfg.noise)
             if stats is not None:
                 stats.push(ro.visited)
                 mlp.obs_mean, mlp.obs_std = stats.mean_std()

@@ -154,6 +154,15 @@ class PerturbedPolicies:
         return self.policy.forward(thetas, obs)
 
 
+def ars_update(delta: np.ndarray, r_plus: np.ndarray, r_minus: np.ndarray, top: int, step: float) -> np.ndarray:
+    """ARS V2-t's change of θ (Mania et al. 2018, Algorithm 2): the ``top`` directions with the best
+    max(r+, r−), each weighted by r+ − r−, times ``step`` / (b σ_R), σ_R the std of the 2b kept returns.
+    Shared by the option learner and SpectRL's product-MDP learner."""
+    keep = np.argsort(-np.maximum(r_plus, r_minus), kind="stable")[:top]
+    sigma = np.concatenate([r_plus[keep], r_minus[keep]]).std()
+    return step / (top * sigma + 1e-8) * ((r_plus[keep] - r_minus[keep]) @ delta[keep])
+
+
 def train_ars(
     policy: MLPPolicy,
     config: ARSConfig,
@@ -194,11 +203,8 @@ def train_ars(
                                      keep_visited=stats is not None, include_final=config.closest_includes_final)
         progress.samples += ro.total_steps
         r = edge_objective(ro, target, config, problem.gamma)
-        r_plus, r_minus = r[:n], r[n:]
-        keep = np.argsort(-np.maximum(r_plus, r_minus), kind="stable")[:b]
-        sigma = np.concatenate([r_plus[keep], r_minus[keep]]).std()
-        scale = config.step_size * (config.noise if config.reference_step else 1.0) / (b * sigma + 1e-8)
-        policy.theta = policy.theta + scale * ((r_plus[keep] - r_minus[keep]) @ delta[keep])
+        step = config.step_size * (config.noise if config.reference_step else 1.0)
+        policy.theta = policy.theta + ars_update(delta, r[:n], r[n:], b, step)
         if stats is not None:
             stats.push(ro.visited)
             policy.obs_mean, policy.obs_std = stats.mean_std()

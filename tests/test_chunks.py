@@ -1,17 +1,15 @@
 """``avi.train_chunks``: an option's round of training as chained jobs that share the workers."""
 
 import json
-import subprocess
 from types import SimpleNamespace
 
 import numpy as np
-import pandas as pd
 
 from avi_orch import open_store
 from avi_orch.graph import Budgets
 
 from .conftest import JOBS
-from .test_resume import cli, job_files, run_cli, sigkill_coordinator, wait_for
+from .test_resume import assert_equal_tables, killed_and_resumed, run_cli
 
 CHUNKED = (JOBS / "four_rooms_tiny.toml").read_text().replace("rounds = 3", "rounds = 2\ntrain_chunks = 3")
 
@@ -56,16 +54,7 @@ def test_chunked_run_chains_each_edge_and_resumes_identically(tmp_path):
 
     # killed while chunks run, resumed: the same tables, no finished chunk again
     path = tmp_path / "killed"
-    proc = subprocess.Popen(cli("run", task, "--store", path, "--name", "c", "--checkpoint-every", "5"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    wait_for(lambda: len(job_files(path, "c", "train")) >= 5, proc)
-    assert not sigkill_coordinator(proc)
-    out = run_cli("resume", "c", "--store", path)
-    assert out.returncode == 0, out.stderr
-    resumed = open_store(path)
-    for name in ("evaluations", "adp", "plans", "training"):
-        want = store.table(name, run="c").drop(columns=["wall_seconds", "run"], errors="ignore")
-        got = resumed.table(name, run="c").drop(columns=["wall_seconds", "run"], errors="ignore")
-        pd.testing.assert_frame_equal(got.reset_index(drop=True), want.reset_index(drop=True))
-    done = resumed.table("jobs", run="c").query("status == 'done'")
+    killed_and_resumed(task, path, "c", "--checkpoint-every", "5", train_jobs=5)
+    assert_equal_tables(path, "c", store.root, "c", ["evaluations", "adp", "plans", "training"])
+    done = open_store(path).table("jobs", run="c").query("status == 'done'")
     assert done.key.is_unique

@@ -91,6 +91,26 @@ def sigkill_coordinator(proc):
     return [w for w in workers if alive(w)]
 
 
+
+def killed_and_resumed(task, store, run, *options, train_jobs=2):
+    """Run ``task`` as ``run`` in ``store``, SIGKILL its coordinator once ``train_jobs`` train jobs
+    are in, check no worker outlives it, and resume the run to its end."""
+    proc = subprocess.Popen(cli("run", task, "--store", store, "--name", run, *options),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    wait_for(lambda: len(job_files(store, run, "train")) >= train_jobs, proc)
+    assert not sigkill_coordinator(proc)
+    out = run_cli("resume", run, "--store", store)
+    assert out.returncode == 0, out.stderr
+
+
+def assert_equal_tables(got_store, got_run, want_store, want_run, names):
+    """The results tables ``names`` of two runs are equal, but for the run's name and wall times."""
+    for name in names:
+        got = open_store(got_store).table(name, run=got_run).drop(columns=["run", "wall_seconds"], errors="ignore")
+        want = open_store(want_store).table(name, run=want_run).drop(columns=["run", "wall_seconds"],
+                                                                      errors="ignore")
+        pd.testing.assert_frame_equal(got.reset_index(drop=True), want.reset_index(drop=True), obj=name)
+
 @pytest.mark.parametrize("moment", ["train", "estimate", "between-rounds"])
 def test_sigkill_then_resume_gives_identical_tables(tmp_path, reference, moment):
     store = tmp_path / "s"

@@ -1,6 +1,5 @@
 """The flat baseline: its task, its one option's MDP (the final task), and runs through the pool."""
 
-import subprocess
 
 import numpy as np
 import pandas as pd
@@ -12,7 +11,7 @@ from avi_orch.families import FAMILIES
 from avi_orch.task import load_task, parse_task
 
 from ..conftest import JOBS
-from ..test_resume import cli, job_files, run_cli, sigkill_coordinator, wait_for
+from ..test_resume import killed_and_resumed, run_cli
 
 FLAT_COLS = ["iteration", "samples", "success_rate", "discounted_return", "plan"]
 
@@ -87,12 +86,7 @@ def test_flat_run_fills_the_evaluations_table_and_counts_only_training(flat_refe
 
 def test_flat_run_resumes_after_a_kill_with_identical_tables(flat_file, flat_reference, tmp_path):
     store = tmp_path / "s"
-    proc = subprocess.Popen(cli("run", flat_file, "--store", store, "--name", "r", "--checkpoint-every", "10"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    wait_for(lambda: len(job_files(store, "r", "train")) >= 2, proc)
-    assert not sigkill_coordinator(proc)
-    out = run_cli("resume", "r", "--store", store)
-    assert out.returncode == 0, out.stderr
+    killed_and_resumed(flat_file, store, "r", "--checkpoint-every", "10")
     got = open_store(store).table("evaluations", run="r")[FLAT_COLS]
     want = open_store(flat_reference).table("evaluations", run="ref")[FLAT_COLS]
     pd.testing.assert_frame_equal(got.reset_index(drop=True), want.reset_index(drop=True))

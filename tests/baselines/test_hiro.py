@@ -1,10 +1,8 @@
 """The HIRO baseline: goal relabelling on a known batch, HIRO's rooms variant, and runs."""
 
 import re
-import subprocess
 
 import numpy as np
-import pandas as pd
 import pytest
 import torch
 
@@ -15,7 +13,7 @@ from avi_orch.families import FAMILIES
 from avi_orch.task import load_task, parse_task
 
 from ..conftest import JOBS
-from ..test_resume import cli, job_files, run_cli, sigkill_coordinator, wait_for
+from ..test_resume import assert_equal_tables, killed_and_resumed, run_cli
 
 TINY = JOBS / "four_rooms_hiro_tiny.toml"
 
@@ -89,14 +87,5 @@ def test_hiro_run_through_the_pool_fills_the_tables(reference):
 
 
 def test_hiro_run_resumes_after_a_kill_with_identical_tables(reference, tmp_path):
-    store = tmp_path / "s"
-    proc = subprocess.Popen(cli("run", TINY, "--store", store, "--name", "r", "--checkpoint-steps", "200"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    wait_for(lambda: len(job_files(store, "r", "train")) >= 2, proc)
-    assert not sigkill_coordinator(proc)
-    out = run_cli("resume", "r", "--store", store)
-    assert out.returncode == 0, out.stderr
-    for name in ("evaluations", "training"):
-        got = open_store(store).table(name, run="r").drop(columns=["run", "wall_seconds"], errors="ignore")
-        want = open_store(reference).table(name, run="ref").drop(columns=["run", "wall_seconds"], errors="ignore")
-        pd.testing.assert_frame_equal(got.reset_index(drop=True), want.reset_index(drop=True))
+    killed_and_resumed(TINY, tmp_path / "s", "r", "--checkpoint-steps", "200")
+    assert_equal_tables(tmp_path / "s", "r", reference, "ref", ["evaluations", "training"])

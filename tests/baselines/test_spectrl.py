@@ -1,7 +1,6 @@
 """The SpectRL baseline: routes, its monitor on hand-made traces, the shaped objective, and runs."""
 
 import re
-import subprocess
 
 import numpy as np
 import pandas as pd
@@ -14,7 +13,7 @@ from avi_orch.baselines.spectrl import Monitor
 from avi_orch.task import load_task, parse_task
 
 from ..conftest import JOBS
-from ..test_resume import cli, job_files, run_cli, sigkill_coordinator, wait_for
+from ..test_resume import assert_equal_tables, killed_and_resumed, run_cli
 
 TINY = JOBS / "four_rooms_spectrl_tiny.toml"
 TWO_ROUTES = "9,4 14,9 | 9,14 14,9"
@@ -106,17 +105,8 @@ def test_spectrl_run_learns_through_the_pool_and_fills_the_tables(reference):
 
 
 def test_spectrl_run_resumes_after_a_kill_mid_training_with_identical_tables(reference, tmp_path):
-    store = tmp_path / "s"
-    proc = subprocess.Popen(cli("run", TINY, "--store", store, "--name", "r", "--checkpoint-every", "3"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    wait_for(lambda: len(job_files(store, "r", "train")) >= 2, proc)
-    assert not sigkill_coordinator(proc)
-    out = run_cli("resume", "r", "--store", store)
-    assert out.returncode == 0, out.stderr
-    for name in ("evaluations", "training"):
-        got = open_store(store).table(name, run="r").drop(columns=["run", "wall_seconds"], errors="ignore")
-        want = open_store(reference).table(name, run="ref").drop(columns=["run", "wall_seconds"], errors="ignore")
-        pd.testing.assert_frame_equal(got.reset_index(drop=True), want.reset_index(drop=True))
+    killed_and_resumed(TINY, tmp_path / "s", "r", "--checkpoint-every", "3")
+    assert_equal_tables(tmp_path / "s", "r", reference, "ref", ["evaluations", "training"])
 
 
 def test_spectrl_checkpoint_resume_is_bit_identical(tmp_path, monkeypatch):

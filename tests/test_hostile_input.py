@@ -97,10 +97,11 @@ def test_catalog_paths_are_confined_to_the_store(finished, tmp_path):
 
 def test_gc_is_refused_while_a_run_is_running(tmp_path):
     store = tmp_path / "s"
-    proc = subprocess.Popen(cli("run", slow_task(tmp_path), "--store", store, "--name", "r"),
+    # a first job that cannot end while the test runs, however slowly the machine starts the gc command
+    proc = subprocess.Popen(cli("run", slow_task(tmp_path, 10**7), "--store", store, "--name", "r"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        wait_for(lambda: (store / "runs" / "r" / "lock").exists() and job_files(store, "r", "train"), proc)
+        wait_for(lambda: (store / "runs" / "r" / "lock").exists() and (store / "runs" / "r" / "jobs").exists(), proc)
         line = one_line_error(run_cli("gc", "--store", store, "--yes"))
         assert "a run is running" in line
     finally:

@@ -182,25 +182,33 @@ def train(rounds: int, steps: int, store_root: str, workers: int, settings: list
     report(store, run, task.avi.estimate_rollouts)
 
 
+CHUNK = r" \[\d+/\d+\]$"  # a chunked train job's label suffix
+
+
 def report(store, run: str, estimate_rollouts: int = 50) -> None:
     """Per round, from the store: samples, wall, success, and per option P̂(reach target) and recent success."""
     ev = store.table("evaluations", run=run)
     adp = store.table("adp", run=run)
     jobs = store.table("jobs", run=run)
+    training = store.table("training", run=run)
     for _, row in ev.iterrows():
         i = int(row.iteration)
         print(f"round {i}: samples {int(row.samples):,}, wall {row.wall_seconds:.0f} s, "
               f"success {row.success_rate:.3f} over {int(row.episodes)} episodes, plan {row.plan}")
         train_jobs = jobs[(jobs.kind == "train") & (jobs["round"] == i) & (jobs.status == "done")]
+        train_jobs = train_jobs.assign(edge=train_jobs.edge.str.replace(CHUNK, "", regex=True))  # avi.train_chunks
+        episodes = training[training["round"] == i]
         for (source, target), rows in adp[adp.iteration == i].groupby(["source", "target"], sort=False):
             reach = float(rows.loc[rows.successor == target, "probability"].sum())
             edge = f"{source}->{target}"
             job = train_jobs[train_jobs.edge == edge]
             meta = store.meta(job.key.iloc[-1]) if len(job) else {}
-            seconds = float(job.seconds.iloc[-1]) if len(job) else float("nan")
+            seconds = float(job.seconds.sum()) if len(job) else float("nan")
+            last = episodes[episodes.edge.str.replace(CHUNK, "", regex=True) == edge].tail(50)
             print(f"  option {edge}: P(reach {target}) ~ {reach:.3f} (discounted by steps, "
-                  f"{estimate_rollouts} rollouts), training episodes' recent success "
-                  f"{meta.get('recent_success', float('nan')):.2f}, train job {seconds:.0f} s")
+                  f"{estimate_rollouts} rollouts), last 50 training episodes' success {last.success.mean():.2f} "
+                  f"and final distance {last.distance.mean():.2f}, {int(job.samples.sum()) if len(job) else 0:,} "
+                  f"steps in {len(job)} train job(s), {seconds:.0f} s")
             # the reward is -distance to the target: how close did training get? (TD3 options' replay buffer)
             if "replay" in meta.get("companions", {}):
                 replay = store.read(meta["companions"]["replay"])

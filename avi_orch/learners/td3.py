@@ -162,7 +162,7 @@ class _Backprop:
         q = torch.baddbmm(c.b3, h2, c.w3)  # (2, B, 1)
         err = q - target.view(1, n, 1)
         g3 = err.clamp(-1.0, 1.0).div_(n)  # d loss / d q
-        loss = torch.where(err.abs() <= 1.0, 0.5 * err * err, err.abs() - 0.5).sum() / n
+        loss = nn.functional.huber_loss(q, target.view(1, n, 1).expand_as(q), reduction="sum") / n
         torch.bmm(h2.transpose(1, 2), g3, out=c.w3.grad)
         torch.sum(g3, 1, keepdim=True, out=c.b3.grad)
         g2 = torch.ops.aten.threshold_backward(torch.bmm(g3, c.w3.transpose(1, 2)), h2, 0)

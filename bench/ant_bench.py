@@ -239,7 +239,11 @@ def main() -> None:
     if args.report:
         from avi_orch import open_store
 
-        report(open_store(args.store), args.report)
+        store = open_store(args.store)
+        if store.run_info(args.report) is None:
+            sys.exit(f"ant_bench: error: no run {args.report!r} in {args.store}; give a run name that "
+                     "'avi-orch runs --store' lists")
+        report(store, args.report)
         return
     if not args.no_throughput:
         throughput(args.throughput_steps)

@@ -69,8 +69,52 @@ class TD3Config:
     steps: int = setting(100_000, "Counted env steps per option per round (whole episodes, as the code).", gt=0)
     warmup: int = setting(500, "First round only: uncounted steps of the noisy initial policy, no updates.", ge=0)
     timeout_terminal: bool = setting(False, "true: a timeout ends the TD target, the reference's Q17.")
+    observation_normalization: str = setting(
+        "none", "none: the raw observation (the reference); running: each dimension standardised by the "
+                "running mean and variance of the observations trained on, clipped at ±10 (RunningNormalizer).",
+        choices=("none", "running"))
     push_penalty: float = setting(10.0, "AntPush only: subtracted from the reward while the block's y "
                                         "displacement exceeds 0.01 (§3.2).", ge=0)
+
+
+class RunningNormalizer:
+    """Per-dimension running mean and variance of every observation trained on (Welford's update), and
+    the standardisation ``clip((obs − mean) / sqrt(var + 0.01), ±10)`` with the current statistics.
+
+    Why: the ant's torso xy is an input of the networks. Far from the origin (AntMaze's r2 at
+    (14, 14)) it dominates the first layer's pre-activations, so the critic barely sees the joints and
+    the option learns no gait: measured on edge r2→goal alone, 110k steps left the final distance
+    at 13.9 raw and brought it to 7.1 with this normaliser (bench/ant_bench.py, FIDELITY). The floor
+    0.01 on the variance keeps near-constant dimensions (the time feature) from being blown up.
+    """
+
+    VAR_FLOOR, CLIP = 1e-2, 10.0
+
+    def __init__(self, dim: int) -> None:
+        self.count, self.mean, self.m2 = 0, np.zeros(dim), np.zeros(dim)
+
+    def update(self, obs: np.ndarray) -> None:
+        self.count += 1
+        delta = obs - self.mean
+        self.mean += delta / self.count
+        self.m2 += delta * (obs - self.mean)
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return standardise(obs, self.state())
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {"count": torch.tensor(self.count), "mean": torch.from_numpy(self.mean.copy()),
+                "m2": torch.from_numpy(self.m2.copy())}
+
+    def load(self, state: dict[str, torch.Tensor]) -> None:
+        self.count, self.mean, self.m2 = int(state["count"]), state["mean"].numpy().copy(), state["m2"].numpy().copy()
+
+
+def standardise(obs: torch.Tensor, stats: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``RunningNormalizer``'s standardisation from its stored statistics (also the option's actor's)."""
+    var = stats["m2"] / max(int(stats["count"]), 1)
+    scale = (var + RunningNormalizer.VAR_FLOOR).rsqrt().to(obs.dtype)
+    return ((obs - stats["mean"].to(obs.dtype)) * scale).clamp_(-RunningNormalizer.CLIP, RunningNormalizer.CLIP)
 
 
 class Actor(nn.Module):
@@ -261,10 +305,26 @@ class TD3:
         self.buffer = ReplayBuffer(obs_dim, act_dim, config.buffer_size)
         self.train_steps = 0
         self._backprop = _Backprop(self.actor, self.critics)
+        self.normalizer = RunningNormalizer(obs_dim) if config.observation_normalization == "running" else None
+
+    def remember(self, obs: np.ndarray, act: np.ndarray, rew: float, next_obs: np.ndarray, done: bool) -> None:
+        """One transition into the replay buffer; its observation into the normaliser's statistics."""
+        if self.normalizer is not None:
+            self.normalizer.update(obs)
+        self.buffer.add(obs, act, rew, next_obs, done)
+
+    def _sample(self) -> tuple[torch.Tensor, ...]:
+        """A minibatch, its observations standardised with the current statistics (when normalising)."""
+        obs, act, rew, next_obs, done = self.buffer.sample(self.config.batch_size, self.rng)
+        if self.normalizer is not None:
+            stats = self.normalizer.state()
+            obs, next_obs = standardise(obs, stats), standardise(next_obs, stats)
+        return obs, act, rew, next_obs, done
 
     def act(self, obs: np.ndarray, explore: bool) -> np.ndarray:
         with torch.no_grad():
-            a = self.actor(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            x = torch.as_tensor(obs, dtype=torch.float32)
+            a = self.actor(x if self.normalizer is None else self.normalizer(x)).numpy()
         if explore:
             a = a + self.rng.normal(0.0, self.config.exploration_std, size=a.shape)
         return np.clip(a, -self.bound, self.bound)
@@ -274,7 +334,7 @@ class TD3:
         Adam steps as ``update_autograd``, without building a graph; equal to it up to float rounding
         (tested)."""
         cfg = self.config
-        obs, act, rew, next_obs, done = self.buffer.sample(cfg.batch_size, self.rng)
+        obs, act, rew, next_obs, done = self._sample()
         with torch.no_grad():
             target = self._td_target(rew, next_obs, done, act)
             out = self._backprop.critic_grads(obs, act, target)
@@ -298,7 +358,7 @@ class TD3:
     def update_autograd(self) -> dict[str, float]:
         """The same train step by autograd: the reference for ``update``'s gradients (tests, benchmarks)."""
         cfg = self.config
-        obs, act, rew, next_obs, done = self.buffer.sample(cfg.batch_size, self.rng)
+        obs, act, rew, next_obs, done = self._sample()
         with torch.no_grad():
             target = self._td_target(rew, next_obs, done, act)
         q = self.critics(obs, act)
@@ -342,7 +402,7 @@ class TD3:
             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
             "train_steps": self.train_steps, "rng": json.dumps(self.rng.bit_generator.state),
             "torch_rng": torch.get_rng_state(),
-        }
+        } | ({} if self.normalizer is None else {"normalizer": self.normalizer.state()})
 
     def replay(self) -> dict[str, np.ndarray]:
         return self.buffer.state()
@@ -357,6 +417,8 @@ class TD3:
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.train_steps = int(state["train_steps"])
+        if self.normalizer is not None and "normalizer" in state:
+            self.normalizer.load(state["normalizer"])
         if rngs:
             self.rng.bit_generator.state = json.loads(state["rng"])
             torch.set_rng_state(state["torch_rng"])
@@ -411,7 +473,7 @@ def train_td3(agent: TD3, env: EdgeMDP, sample_starts: StartSampler, progress: T
             timeout = not terminated and t > env.max_steps
             done = terminated or (timeout and cfg.timeout_terminal)
             reward = env.reward(next_obs)
-            agent.buffer.add(obs, act, reward, next_obs, done)
+            agent.remember(obs, act, reward, next_obs, done)
             ret, length = ret + reward, t
             if progress.warmup_done < warmup:
                 progress.warmup_done += 1
@@ -501,9 +563,12 @@ class TD3Learner(Learner):
         net.load_state_dict(sd)
         net.eval()
 
+        stats = state.get("normalizer")
+
         def act(obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
             with torch.no_grad():
-                a = net(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+                x = torch.as_tensor(obs, dtype=torch.float32)
+                a = net(x if stats is None else standardise(x, stats)).numpy()
             return np.clip(a, -bound, bound).astype(float)
 
         return act

@@ -1,8 +1,10 @@
 """TD3 learner: it improves a trivial edge, and its state (torch) and replay buffer (npz) round-trip exactly."""
 
+import dataclasses
 import io
 
 import numpy as np
+import pytest
 import torch
 
 from avi_orch.learners.td3 import TD3, TD3Config
@@ -22,7 +24,7 @@ def episode(agent, explore, train, rng, warmup=False):
         nx = x + 0.1 * a.astype(np.float32)
         r = -abs(float(nx[0]) - 1.0)
         reached = bool(nx[0] >= 1.0)
-        agent.buffer.add(x, a, r, nx, reached)
+        agent.remember(x, a, r, nx, reached)
         if train:
             agent.update()
         x, total = nx, total + r
@@ -48,9 +50,11 @@ def test_td3_improves_a_trivial_edge():
     assert after > before + 5 and after > -6  # the optimum is -4.5 (full speed), standing still -20
 
 
-def test_state_round_trip_continues_bit_identically():
+@pytest.mark.parametrize("normalization", ["none", "running"])
+def test_state_round_trip_continues_bit_identically(normalization):
     torch.set_num_threads(1)
-    a = TD3(1, 1, 1.0, CFG, seed=1)
+    cfg = dataclasses.replace(CFG, observation_normalization=normalization)
+    a = TD3(1, 1, 1.0, cfg, seed=1)
     rng_a = np.random.default_rng(1)
     for _ in range(5):
         episode(a, True, False, rng_a, warmup=True)
@@ -61,7 +65,7 @@ def test_state_round_trip_continues_bit_identically():
     env_state = rng_a.bit_generator.state
     run(a, 3, rng_a)  # uninterrupted
 
-    b = TD3(1, 1, 1.0, CFG, seed=99)  # a fresh process would build it with any seed, then load
+    b = TD3(1, 1, 1.0, cfg, seed=99)  # a fresh process would build it with any seed, then load
     blob.seek(0)
     replay.seek(0)
     with np.load(replay, allow_pickle=False) as arrays:
@@ -73,6 +77,37 @@ def test_state_round_trip_continues_bit_identically():
         assert torch.equal(p, q), k
     assert len(a.buffer) == len(b.buffer) > 0
     np.testing.assert_array_equal(a.buffer.obs, b.buffer.obs)
+    if normalization == "running":
+        assert a.normalizer.count == b.normalizer.count > 0
+        np.testing.assert_array_equal(a.normalizer.m2, b.normalizer.m2)
+
+
+def test_running_normalizer_standardises_with_the_observations_trained_on():
+    """Its statistics are the mean and variance of every remembered observation; the agent acts on the
+    standardised observation, and the option's actor built from the stored state acts the same."""
+    from avi_orch.learners.td3 import TD3Learner
+
+    cfg = dataclasses.replace(CFG, observation_normalization="running")
+    agent = TD3(3, 2, np.array([1.0, 2.0]), cfg, seed=0)
+    rng = np.random.default_rng(0)
+    seen = rng.normal([14.0, -3.0, 0.0], [2.0, 0.5, 1e-3], size=(400, 3))
+    for obs in seen:
+        agent.remember(obs, np.zeros(2), 0.0, obs, False)
+    np.testing.assert_allclose(agent.normalizer.mean, seen.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(agent.normalizer.m2 / agent.normalizer.count, seen.var(0), rtol=1e-9)
+    probe = torch.tensor([[14.0, -3.0, 0.5], [20.0, -3.5, 0.0]])
+    z = agent.normalizer(probe)
+    expected = (probe.double() - seen.mean(0)) / np.sqrt(seen.var(0) + 0.01)
+    torch.testing.assert_close(z, expected.float().clamp(-10, 10))
+    assert abs(float(z[0, 2]) - 5.0) < 1e-3 and z[0, 0].abs() < 0.2  # floored variance: not blown up
+
+    class Problem:
+        action_scale = np.array([1.0, 2.0])
+
+    option = TD3Learner.actor(None, agent.state(), Problem())
+    np.testing.assert_allclose(option(probe.numpy()), agent.act(probe.numpy(), explore=False), rtol=1e-6)
+    raw = TD3(3, 2, np.array([1.0, 2.0]), CFG, seed=0)  # the same networks without the normaliser
+    assert not np.allclose(TD3Learner.actor(None, raw.state(), Problem())(probe.numpy()), option(probe.numpy()))
 
 
 def test_replay_buffer_state_round_trips_and_shrinks_to_the_newest():

@@ -5,7 +5,8 @@
    alternated A B A B so that drift hits both; it prints env steps/s (= updates/s), the update
    and env-step costs, and the ratio. Then the critic updates of a round's 3 edges as 3 separate
    models against one stacked model (batched matmuls), to see whether stacking the edges pays.
-2. ``jobs/ant_maze.toml`` through the real process pool for ``--rounds`` rounds with
+2. ``jobs/ant_maze.toml`` (or ``--task``: ``jobs/ant_push.toml``, ``jobs/ant_fall.toml``) through
+   the real process pool for ``--rounds`` rounds with
    ``--steps`` counted TD3 steps per option per round (the paper: 100,000 and 50 rounds).
    Per round, from the store: samples, wall time, success rate of the hierarchical policy,
    and per option the estimated probability of reaching its target (P̂ from the ADP table)
@@ -13,6 +14,7 @@
 
     python bench/ant_bench.py [--rounds 1] [--steps 100000] [--store artifacts/bench-ant] [--no-train]
                               [--set avi.stop_success=0.8 ...] [--until 0.8] [--wall-budget 7200] [--name RUN]
+                              [--task jobs/ant_push.toml]
     python bench/ant_bench.py --report ant-maze-100000     # the report again, from the store
 """
 
@@ -145,8 +147,9 @@ def stacked(agents: int = 3, n: int = 300) -> None:
 
 
 def train(rounds: int, steps: int, store_root: str, workers: int, settings: list[str] | None = None,
-          name: str | None = None, until: float = 0.8, wall_budget: float = float("inf")) -> None:
-    """AntMaze round after round until the task success reaches ``until`` or the run's wall clock passes
+          name: str | None = None, until: float = 0.8, wall_budget: float = float("inf"),
+          task_file: Path = ROOT / "jobs" / "ant_maze.toml") -> None:
+    """The ant task round after round until the task success reaches ``until`` or the run's wall clock passes
     ``wall_budget`` seconds (checked after each round), at most ``rounds`` rounds. Each step re-runs the
     task with one more round: the finished rounds are found in the store, so an interrupted benchmark
     resumes where it stopped (run it again with the same arguments)."""
@@ -160,14 +163,13 @@ def train(rounds: int, steps: int, store_root: str, workers: int, settings: list
     from avi_orch.task import apply_overrides, task_from_dict
 
     settings = [f"learner.steps={steps}", *(settings or [])]
-    run = name or f"ant-maze-{steps}"
+    run = name or f"{task_file.stem.replace('_', '-')}-{steps}"
     store = open_store(store_root, create=True)
-    print(f"AntMaze: up to {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} "
+    print(f"{task_file.name}: up to {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} "
           f"workers, until success >= {until} or {wall_budget:g} s of wall; settings {settings}; run {run}")
     for r in range(1, rounds + 1):
-        document = apply_overrides(tomllib.loads((ROOT / "jobs" / "ant_maze.toml").read_text()),
-                                   [f"avi.rounds={r}", *settings])
-        task = task_from_dict(document, "jobs/ant_maze.toml")
+        document = apply_overrides(tomllib.loads(task_file.read_text()), [f"avi.rounds={r}", *settings])
+        task = task_from_dict(document, str(task_file))
         offset = prepare_run(store, task, run, force=True)
         scheduler = Scheduler(store, run, lambda: process_pool(workers), clock_offset=offset,
                               on_event=progress_printer(print, False))
@@ -231,8 +233,10 @@ def main() -> None:
     parser.add_argument("--no-train", action="store_true")
     parser.add_argument("--report", metavar="RUN", help="only print the per-round report of RUN from --store")
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
-                        help="a task setting over jobs/ant_maze.toml, e.g. avi.stop_success=0.8 (repeatable)")
-    parser.add_argument("--name", help="run name (default: ant-maze-STEPS)")
+                        help="a task setting over the task file, e.g. avi.stop_success=0.8 (repeatable)")
+    parser.add_argument("--name", help="run name (default: the task file's stem and STEPS, e.g. ant-maze-100000)")
+    parser.add_argument("--task", type=Path, default=ROOT / "jobs" / "ant_maze.toml",
+                        help="the ant task file of the A-AVI rounds (default jobs/ant_maze.toml)")
     parser.add_argument("--until", type=float, default=0.8, help="stop once the task success reaches this")
     parser.add_argument("--wall-budget", type=float, default=float("inf"), help="stop after this many seconds")
     args = parser.parse_args()
@@ -249,8 +253,11 @@ def main() -> None:
         throughput(args.throughput_steps)
         stacked()
     if not args.no_train:
+        if not args.task.is_file():
+            sys.exit(f"ant_bench: error: --task {args.task}: no such file; give an ant task file such as "
+                     "jobs/ant_push.toml")
         train(args.rounds, args.steps, args.store, args.workers, args.settings, args.name, args.until,
-              args.wall_budget)
+              args.wall_budget, args.task)
 
 
 if __name__ == "__main__":

@@ -84,7 +84,7 @@ class RunningNormalizer:
     Why: the ant's torso xy is an input of the networks. Far from the origin (AntMaze's r2 at
     (14, 14)) it dominates the first layer's pre-activations, so the critic barely sees the joints and
     the option learns no gait: measured on edge r2→goal alone, 110k steps left the final distance
-    at 13.9 raw and brought it to 7.1 with this normaliser (bench/ant_bench.py, FIDELITY). The floor
+    at 13.9 raw and brought it to 7.1 with this normaliser (bench/edge_bench.py, FIDELITY). The floor
     0.01 on the variance keeps near-constant dimensions (the time feature) from being blown up.
     """
 

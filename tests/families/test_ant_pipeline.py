@@ -94,10 +94,12 @@ def test_an_option_is_the_actor_and_loads_with_weights_only(smoke_run):
     assert a.shape == (5, 8) and np.all(np.abs(a) <= 30)
 
 
-def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, monkeypatch):
+@pytest.mark.parametrize("normalization", ["none", "running"])
+def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, monkeypatch, normalization):
     task = load_task(SMOKE)
     config = {"problem": task.problem(), "seed": 0, "source": 0, "target": 1, "round": 1, "start_sampling": "centre",
-              "learner": {**task.learner.__dict__, "hidden": list(task.learner.hidden), "steps": 400}}
+              "learner": {**task.learner.__dict__, "hidden": list(task.learner.hidden), "steps": 400,
+                          "observation_normalization": normalization}}
     spec = JobSpec("train", "cd" * 16, "cd" * 16, str(tmp_path), config,
                    {"policy": None, "replay": None, "distribution": None}, "ant", "td3", checkpoint_steps=100)
     first = execute(spec)
@@ -134,7 +136,10 @@ def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, mon
     companions = {ref.kind: ref for ref in second.companions}
     resumed, replay_b = read_payload(tmp_path, second.ref), read_payload(tmp_path, companions["replay"])
     pd.testing.assert_frame_equal(stats_a, read_payload(tmp_path, companions["training"]))
-    for part in ("actor", "critics", "actor_target", "critics_target"):
+    parts = ("actor", "critics", "actor_target", "critics_target") + (("normalizer",) if normalization == "running"
+                                                                      else ())
+    assert ("normalizer" in uninterrupted) == (normalization == "running")
+    for part in parts:
         for k, v in uninterrupted[part].items():
             assert torch.equal(v, resumed[part][k]), (part, k)
     for k in replay_a:

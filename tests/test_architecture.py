@@ -74,6 +74,20 @@ def test_a_rooms_job_never_imports_mujoco(tmp_path):
     assert out.stdout.strip() == "False"
 
 
+def test_the_cli_and_the_results_tables_never_import_torch(tmp_path):
+    """torch costs seconds to import; commands that only read tables (runs, results, status) and a
+    rooms task's parsing must not pay it. Torch comes in with the first learner state read or written."""
+    code = (
+        "import sys; import avi_orch.cli; from avi_orch import open_store; from avi_orch.task import load_task; "
+        f"load_task({str(ROOT / 'jobs' / 'nine_rooms.toml')!r}); "
+        f"s = open_store({str(tmp_path / 'store')!r}, create=True); s.table('evaluations'); s.table('runs'); "
+        "print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
 def test_import_avi_orch_registers_every_env():
     out = subprocess.run([sys.executable, "-c", "import avi_orch, gymnasium as gym; "
                           "env = gym.make('avi_orch/AntMaze-v0'); print(env.spec.max_episode_steps)"],

@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import torch
 
 from avi_orch.config import setting
 from avi_orch.families.base import Actor, OptionRollouts, Problem, StartSampler, TanhMLP
@@ -273,6 +272,8 @@ class ARS(Learner):
     # ------------------------------------------------------------------ checkpoints
     @staticmethod
     def _save(job: TrainJob, policy: MLPPolicy, progress: ARSProgress, rng: np.random.Generator) -> None:
+        import torch
+
         state: dict[str, Any] = {f"policy.{k}": v for k, v in policy.state_dict().items()}
         state |= {"iteration": progress.iteration, "samples": progress.samples,
                   "rng": json.dumps(rng.bit_generator.state)}

@@ -17,7 +17,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pandas as pd
-import torch
 
 from avi_orch.families.base import Actor, Problem, StartSampler, TaskRollouts
 
@@ -119,6 +118,8 @@ def load_checkpoint(path: Path) -> dict[str, Any] | None:
     a damaged checkpoint only costs the work since the job started)."""
     if not path.exists():
         return None
+    import torch  # here: a command that loads no learner state never pays torch's import
+
     try:
         return torch.load(path, weights_only=True)
     except Exception:

@@ -13,9 +13,12 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 
 @dataclass
@@ -66,6 +69,8 @@ class MLPPolicy:
 
     # ----------------------------------------------------------------- torch state_dict I/O
     def state_dict(self) -> dict[str, torch.Tensor]:
+        import torch  # imported here: parsing a task or planning never loads torch
+
         sd: dict[str, torch.Tensor] = {}
         for i, (w, b) in enumerate(self.layers(self.theta[None])):
             sd[f"{2 * i}.weight"] = torch.from_numpy(np.ascontiguousarray(w[0].T))

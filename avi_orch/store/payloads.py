@@ -22,7 +22,6 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
-import torch
 
 FORMATS = {"parquet": ".parquet", "torch": ".pt", "npz": ".npz"}
 
@@ -108,6 +107,8 @@ def write_payload(root: str | Path, kind: str, key: str, payload: pd.DataFrame |
             elif fmt == "npz":
                 np.savez(f, **payload)
             else:
+                import torch  # imported here: a command that touches only tables never loads torch
+
                 torch.save(payload, f)
             f.flush()
             os.fsync(f.fileno())
@@ -184,6 +185,8 @@ def _decode(data: bytes, ref: ArtifactRef) -> pd.DataFrame | dict[str, Any]:
     if ref.format == "npz":
         with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
             return Arrays(arrays)
+    import torch
+
     return torch.load(io.BytesIO(data), weights_only=True)
 
 

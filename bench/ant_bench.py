@@ -158,7 +158,7 @@ def train(rounds: int, steps: int, store_root: str, workers: int, settings: list
     from avi_orch import open_store
     from avi_orch.graph import AAVI
     from avi_orch.progress import progress_printer
-    from avi_orch.runs import prepare_run
+    from avi_orch.runs import prepare_run, run_lock
     from avi_orch.scheduler import Scheduler, process_pool
     from avi_orch.task import apply_overrides, task_from_dict
 
@@ -167,20 +167,21 @@ def train(rounds: int, steps: int, store_root: str, workers: int, settings: list
     store = open_store(store_root, create=True)
     print(f"{task_file.name}: up to {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} "
           f"workers, until success >= {until} or {wall_budget:g} s of wall; settings {settings}; run {run}")
-    for r in range(1, rounds + 1):
-        document = apply_overrides(tomllib.loads(task_file.read_text()), [f"avi.rounds={r}", *settings])
-        task = task_from_dict(document, str(task_file))
-        offset = prepare_run(store, task, run, force=True)
-        scheduler = Scheduler(store, run, lambda: process_pool(workers), clock_offset=offset,
-                              on_event=progress_printer(print, False))
-        try:
-            AAVI(task, store, scheduler, print).run()
-        finally:
-            scheduler.close()
-        last = store.table("evaluations", run=run).iloc[-1]
-        if last.success_rate >= until or last.wall_seconds >= wall_budget:
-            break
-    store.set_status(run, "done")
+    with run_lock(store, run):  # as `avi-orch run`: `avi-orch runs` and `status` see it running
+        for r in range(1, rounds + 1):
+            document = apply_overrides(tomllib.loads(task_file.read_text()), [f"avi.rounds={r}", *settings])
+            task = task_from_dict(document, str(task_file))
+            offset = prepare_run(store, task, run, force=True)
+            scheduler = Scheduler(store, run, lambda: process_pool(workers), clock_offset=offset,
+                                  on_event=progress_printer(print, False))
+            try:
+                AAVI(task, store, scheduler, print).run()
+            finally:
+                scheduler.close()
+            last = store.table("evaluations", run=run).iloc[-1]
+            if last.success_rate >= until or last.wall_seconds >= wall_budget:
+                break
+        store.set_status(run, "done")
     report(store, run, task.avi.estimate_rollouts)
 
 
@@ -256,8 +257,13 @@ def main() -> None:
         if not args.task.is_file():
             sys.exit(f"ant_bench: error: --task {args.task}: no such file; give an ant task file such as "
                      "jobs/ant_push.toml")
-        train(args.rounds, args.steps, args.store, args.workers, args.settings, args.name, args.until,
-              args.wall_budget, args.task)
+        from avi_orch.store import StoreError
+
+        try:
+            train(args.rounds, args.steps, args.store, args.workers, args.settings, args.name, args.until,
+                  args.wall_budget, args.task)
+        except StoreError as exc:  # the run is already running, the store is locked or damaged
+            sys.exit(f"ant_bench: error: {exc}")
 
 
 if __name__ == "__main__":

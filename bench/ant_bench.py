@@ -164,6 +164,8 @@ def train(rounds: int, steps: int, store_root: str, workers: int, settings: list
 
     settings = [f"learner.steps={steps}", *(settings or [])]
     run = name or f"{task_file.stem.replace('_', '-')}-{steps}"
+    # the settings are checked before the store is made: bad input writes nothing
+    task_from_dict(apply_overrides(tomllib.loads(task_file.read_text()), settings), str(task_file))
     store = open_store(store_root, create=True)
     print(f"{task_file.name}: up to {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} "
           f"workers, until success >= {until} or {wall_budget:g} s of wall; settings {settings}; run {run}")
@@ -257,13 +259,23 @@ def main() -> None:
         if not args.task.is_file():
             sys.exit(f"ant_bench: error: --task {args.task}: no such file; give an ant task file such as "
                      "jobs/ant_push.toml")
-        from avi_orch.store import StoreError
+        import math
+        import tomllib
 
+        from avi_orch.store import StoreError
+        from avi_orch.task import TaskError
+
+        if math.isnan(args.wall_budget) or args.wall_budget <= 0 or args.rounds <= 0:
+            sys.exit("ant_bench: error: --wall-budget and --rounds must be positive numbers")
         try:
             train(args.rounds, args.steps, args.store, args.workers, args.settings, args.name, args.until,
                   args.wall_budget, args.task)
         except StoreError as exc:  # the run is already running, the store is locked or damaged
             sys.exit(f"ant_bench: error: {exc}")
+        except TaskError as exc:  # a bad --set or --steps
+            sys.exit(f"ant_bench: error: {exc}")
+        except tomllib.TOMLDecodeError as exc:
+            sys.exit(f"ant_bench: error: --task {args.task}: {exc}")
 
 
 if __name__ == "__main__":

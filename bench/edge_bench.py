@@ -34,6 +34,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
+    for flag, value in (("--steps", args.steps), ("--every", args.every)):
+        if value <= 0:
+            sys.exit(f"edge_bench: error: {flag} must be a positive whole number (got {value})")
 
     import torch
 
@@ -44,7 +47,9 @@ def main() -> None:
     torch.set_num_threads(1)
     try:
         task = task_from_dict(apply_overrides(tomllib.loads(Path(args.task).read_text()), args.settings), args.task)
-    except (OSError, tomllib.TOMLDecodeError, TaskError) as exc:
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        sys.exit(f"edge_bench: error: --task {args.task}: {exc}; give a TD3 task file such as jobs/ant_maze.toml")
+    except TaskError as exc:
         sys.exit(f"edge_bench: error: {exc}")
     if not isinstance(task.learner, TD3Config):
         sys.exit(f"edge_bench: error: {args.task} trains its options with {task.learner_kind!r}; give a TD3 task")
@@ -72,7 +77,10 @@ def main() -> None:
 
     print(f"edge {args.edge} of {args.task}, seed {args.seed}, {args.steps:,} steps, settings {args.settings}",
           flush=True)
-    train_td3(agent, env, sampler, TD3Progress(), task.learner.warmup, args.steps, on_episode)
+    try:
+        train_td3(agent, env, sampler, TD3Progress(), task.learner.warmup, args.steps, on_episode)
+    except KeyboardInterrupt:  # it writes nothing, so nothing is lost
+        sys.exit("edge_bench: interrupted")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,8 @@
 2. ``jobs/ant_maze.toml`` (or ``--task``: ``jobs/ant_push.toml``, ``jobs/ant_fall.toml``) through
    the real process pool for ``--rounds`` rounds with
    ``--steps`` counted TD3 steps per option per round (the paper: 100,000 and 50 rounds).
+   ``--task jobs/ant_maze_flat.toml`` runs the flat baseline instead (one TD3 policy, 300k steps
+   per round unless ``--steps`` says otherwise).
    Per round, from the store: samples, wall time, success rate of the hierarchical policy,
    and per option the estimated probability of reaching its target (P̂ from the ADP table)
    and its recent training-episode success.
@@ -146,7 +148,7 @@ def stacked(agents: int = 3, n: int = 300) -> None:
           f"(ratio {a / b:.2f}x)")
 
 
-def train(rounds: int, steps: int, store_root: str, workers: int, settings: list[str] | None = None,
+def train(rounds: int, steps: int | None, store_root: str, workers: int, settings: list[str] | None = None,
           name: str | None = None, until: float = 0.8, wall_budget: float = float("inf"),
           task_file: Path = ROOT / "jobs" / "ant_maze.toml") -> None:
     """The ant task round after round until the task success reaches ``until`` or the run's wall clock passes
@@ -156,16 +158,16 @@ def train(rounds: int, steps: int, store_root: str, workers: int, settings: list
     import tomllib
 
     from avi_orch import open_store
-    from avi_orch.graph import AAVI
     from avi_orch.progress import progress_printer
-    from avi_orch.runs import prepare_run, run_lock
+    from avi_orch.runs import job_graph, prepare_run, run_lock
     from avi_orch.scheduler import Scheduler, process_pool
     from avi_orch.task import apply_overrides, task_from_dict
 
-    settings = [f"learner.steps={steps}", *(settings or [])]
-    run = name or f"{task_file.stem.replace('_', '-')}-{steps}"
+    settings = ([f"learner.steps={steps}"] if steps is not None else []) + list(settings or [])
     # the settings are checked before the store is made: bad input writes nothing
-    task_from_dict(apply_overrides(tomllib.loads(task_file.read_text()), settings), str(task_file))
+    checked = task_from_dict(apply_overrides(tomllib.loads(task_file.read_text()), settings), str(task_file))
+    steps = getattr(checked.learner, "steps", steps)  # TD3's budget (an ARS task has iterations)
+    run = name or f"{task_file.stem.replace('_', '-')}-{steps}"
     store = open_store(store_root, create=True)
     print(f"{task_file.name}: up to {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} "
           f"workers, until success >= {until} or {wall_budget:g} s of wall; settings {settings}; run {run}")
@@ -177,7 +179,7 @@ def train(rounds: int, steps: int, store_root: str, workers: int, settings: list
             scheduler = Scheduler(store, run, lambda: process_pool(workers), clock_offset=offset,
                                   on_event=progress_printer(print, False))
             try:
-                AAVI(task, store, scheduler, print).run()
+                job_graph(task, store, scheduler, print).run()  # A-AVI, or the flat baseline (ant_maze_flat)
             finally:
                 scheduler.close()
             last = store.table("evaluations", run=run).iloc[-1]
@@ -203,15 +205,24 @@ def report(store, run: str, estimate_rollouts: int = 50) -> None:
         train_jobs = jobs[(jobs.kind == "train") & (jobs["round"] == i) & (jobs.status == "done")]
         train_jobs = train_jobs.assign(edge=train_jobs.edge.str.replace(CHUNK, "", regex=True))  # avi.train_chunks
         episodes = training[training["round"] == i]
-        for (source, target), rows in adp[adp.iteration == i].groupby(["source", "target"], sort=False):
-            reach = float(rows.loc[rows.successor == target, "probability"].sum())
+        estimated = adp[adp.iteration == i]
+        if len(estimated):
+            edges = [e for e, _ in estimated.groupby(["source", "target"], sort=False)]
+        else:  # the flat baseline: nothing is estimated
+            edges = [tuple(e.split("->")) for e in dict.fromkeys(train_jobs.edge)]
+        for source, target in edges:
+            reach = float("nan")
+            if len(estimated):
+                rows = estimated[(estimated.source == source) & (estimated.target == target)]
+                reach = float(rows.loc[rows.successor == target, "probability"].sum())
             edge = f"{source}->{target}"
             job = train_jobs[train_jobs.edge == edge]
             meta = store.meta(job.key.iloc[-1]) if len(job) else {}
             seconds = float(job.seconds.sum()) if len(job) else float("nan")
             last = episodes[episodes.edge.str.replace(CHUNK, "", regex=True) == edge].tail(50)
-            print(f"  option {edge}: P(reach {target}) ~ {reach:.3f} (discounted by steps, "
-                  f"{estimate_rollouts} rollouts), last 50 training episodes' success {last.success.mean():.2f} "
+            estimate = (f"P(reach {target}) ~ {reach:.3f} (discounted by steps, {estimate_rollouts} rollouts)"
+                        if len(estimated) else "not estimated (flat)")
+            print(f"  option {edge}: {estimate}, last 50 training episodes' success {last.success.mean():.2f} "
                   f"and final distance {last.distance.mean():.2f}, {int(job.samples.sum()) if len(job) else 0:,} "
                   f"steps in {len(job)} train job(s), {seconds:.0f} s")
             # the reward is -distance to the target: how close did training get? (TD3 options' replay buffer)
@@ -228,7 +239,8 @@ def report(store, run: str, estimate_rollouts: int = 50) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=1)
-    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--steps", type=int, help="counted TD3 steps per option per round (default: the task "
+                        "file's learner.steps, 100,000 in the ant presets)")
     parser.add_argument("--throughput-steps", type=int, default=1500)
     parser.add_argument("--store", default=str(ROOT / "artifacts" / "bench-ant"))
     parser.add_argument("--workers", type=int, default=2)

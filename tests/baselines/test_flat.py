@@ -92,3 +92,38 @@ def test_flat_run_resumes_after_a_kill_with_identical_tables(flat_file, flat_ref
     pd.testing.assert_frame_equal(got.reset_index(drop=True), want.reset_index(drop=True))
     done = open_store(store).table("jobs", run="r").query("status == 'done'")
     assert done["key"].is_unique
+
+
+def test_the_flat_ant_option_trains_in_the_final_task():
+    """The ant too: from the same starts, the option's rollouts are the final task's, step for step."""
+    task = flat_task(load_task(JOBS / "ant_maze_smoke.toml"))
+    assert task.regions.names == ["start", "goal"] and task.option_horizon == task.horizon == 60
+    problem = FAMILIES.get("ant").problem(task.problem())
+    starts = problem.initial_starts(0, 6, np.random.default_rng(0))
+
+    def actor(obs, rows=None):  # a fixed, state-dependent gait: the two must see the same observations
+        return 30 * np.tanh(np.sin(3 * obs[:, 2:10] + obs[:, :1]))
+
+    opt = problem.option_rollouts(0, 1, actor, starts, np.random.default_rng(2))
+    ro = problem.task_rollouts([actor], np.array([0, -1]), starts, np.random.default_rng(2), record=True)
+    np.testing.assert_array_equal(opt.steps, ro.steps)
+    np.testing.assert_array_equal(opt.final_region == 1, ro.reached)
+    final_xy = ro.trajectories[ro.steps, np.arange(len(starts))]
+    np.testing.assert_array_equal(opt.final_states[:, :2], final_xy)
+    assert (np.linalg.norm(final_xy - starts[:, :2], axis=1) > 0.05).all()  # every ant moved
+
+
+def test_flat_runs_on_the_ant_through_the_pool(tmp_path):
+    text = (JOBS / "ant_maze_smoke.toml").read_text().replace('algorithm = "a-avi"', 'algorithm = "flat"')
+    path = tmp_path / "flat.toml"
+    path.write_text(text)
+    out = run_cli("run", path, "--store", tmp_path / "s", "--name", "r", "--workers", "1")
+    assert out.returncode == 0, out.stderr
+    store = open_store(tmp_path / "s")
+    ev, training = store.table("evaluations", run="r"), store.table("training", run="r")
+    assert list(ev.iteration) == [1, 2] and ev.plan.unique().tolist() == ["start -> goal"]
+    assert training.edge.unique().tolist() == ["start->goal"]
+    per_round = training.groupby("round").steps.max().cumsum().to_numpy()  # counted steps, warm-up not
+    np.testing.assert_array_equal(ev.samples.to_numpy(), per_round)  # samples = TD3's counted steps only
+    assert (per_round[0] >= 300) and (np.diff(per_round) >= 300).all()  # whole episodes: at least the budget
+    assert set(store.table("jobs", run="r").kind) == {"train", "plan", "evaluate"}

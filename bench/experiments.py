@@ -2,7 +2,8 @@
 
 Figures (each curve over the given seeds; each task is one sweep whose runs interleave on one pool):
   (a) A-AVI, the no-alternation ablation, and the flat, SpectRL and HIRO baselines on 9-Rooms and
-      16-Rooms, success and discounted return against samples and against minutes;
+      16-Rooms (9-Rooms: HIRO also on its own rooms, jobs/nine_rooms_hiro_env.toml), success and
+      discounted return against samples and against minutes;
   (b) doorways vs room centres vs full rooms (9-Rooms);
   (c) random regions vs HIRO (9-Rooms), against samples and minutes;
   (d) the transfer: R-AVI re-planning 9-Rooms-Obstacle with the 9-Rooms options (`avi-orch plan
@@ -28,7 +29,7 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = {
     "baselines-9rooms": ["nine_rooms", "nine_rooms_no_alternation", "nine_rooms_flat", "nine_rooms_spectrl",
-                         "nine_rooms_hiro"],
+                         "nine_rooms_hiro", "nine_rooms_hiro_env"],  # HIRO on avi-orch's rooms and on its own
     "baselines-16rooms": ["sixteen_rooms", "sixteen_rooms_no_alternation", "sixteen_rooms_flat",
                           "sixteen_rooms_spectrl", "sixteen_rooms_hiro"],
     "regions-9rooms": ["nine_rooms", "nine_rooms_room_centers", "nine_rooms_full_rooms"],
@@ -68,7 +69,7 @@ def budget(stem: str, args: argparse.Namespace) -> list[str]:
     """The ``--set`` overrides of a task's runs: each learner's own budget fields."""
     if stem.endswith("_spectrl"):
         return [f"avi.rounds={args.spectrl_rounds}", f"learner.iterations={args.spectrl_iterations}"]
-    if stem.endswith("_hiro"):
+    if stem.endswith(("_hiro", "_hiro_env")):
         return [f"avi.rounds={args.hiro_rounds}", f"learner.steps={args.hiro_steps}"]
     if stem == TRANSFER[1]:  # A-AVI from scratch on the re-planned task: its first rounds (facts §7.3 (d))
         return ["algorithm=a-avi", f"avi.rounds={min(3, args.rounds)}", f"learner.iterations={args.iterations}"]

@@ -92,15 +92,19 @@ class RunningNormalizer:
 
     def __init__(self, dim: int) -> None:
         self.count, self.mean, self.m2 = 0, np.zeros(dim), np.zeros(dim)
+        self._shift_scale: tuple[torch.Tensor, torch.Tensor] | None = None  # for the current statistics
 
     def update(self, obs: np.ndarray) -> None:
         self.count += 1
         delta = obs - self.mean
         self.mean += delta / self.count
         self.m2 += delta * (obs - self.mean)
+        self._shift_scale = None
 
     def __call__(self, obs: torch.Tensor) -> torch.Tensor:
-        return standardise(obs, self.state())
+        if self._shift_scale is None:  # once per new observation: an env step's act and update share it
+            self._shift_scale = shift_scale(self.count, self.mean, self.m2)
+        return standardised(obs, *self._shift_scale)
 
     def state(self) -> dict[str, torch.Tensor]:
         return {"count": torch.tensor(self.count), "mean": torch.from_numpy(self.mean.copy()),
@@ -108,13 +112,17 @@ class RunningNormalizer:
 
     def load(self, state: dict[str, torch.Tensor]) -> None:
         self.count, self.mean, self.m2 = int(state["count"]), state["mean"].numpy().copy(), state["m2"].numpy().copy()
+        self._shift_scale = None
 
 
-def standardise(obs: torch.Tensor, stats: dict[str, torch.Tensor]) -> torch.Tensor:
-    """``RunningNormalizer``'s standardisation from its stored statistics (also the option's actor's)."""
-    var = stats["m2"] / max(int(stats["count"]), 1)
-    scale = (var + RunningNormalizer.VAR_FLOOR).rsqrt().to(obs.dtype)
-    return ((obs - stats["mean"].to(obs.dtype)) * scale).clamp_(-RunningNormalizer.CLIP, RunningNormalizer.CLIP)
+def shift_scale(count: int, mean: np.ndarray, m2: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """``RunningNormalizer``'s standardisation as float32 (shift, scale), from its statistics."""
+    scale = 1.0 / np.sqrt(m2 / max(count, 1) + RunningNormalizer.VAR_FLOOR)
+    return torch.from_numpy(mean.astype(np.float32)), torch.from_numpy(scale.astype(np.float32))
+
+
+def standardised(obs: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return ((obs - shift) * scale).clamp_(-RunningNormalizer.CLIP, RunningNormalizer.CLIP)
 
 
 class Actor(nn.Module):
@@ -317,8 +325,7 @@ class TD3:
         """A minibatch, its observations standardised with the current statistics (when normalising)."""
         obs, act, rew, next_obs, done = self.buffer.sample(self.config.batch_size, self.rng)
         if self.normalizer is not None:
-            stats = self.normalizer.state()
-            obs, next_obs = standardise(obs, stats), standardise(next_obs, stats)
+            obs, next_obs = self.normalizer(obs), self.normalizer(next_obs)
         return obs, act, rew, next_obs, done
 
     def act(self, obs: np.ndarray, explore: bool) -> np.ndarray:
@@ -564,11 +571,13 @@ class TD3Learner(Learner):
         net.eval()
 
         stats = state.get("normalizer")
+        if stats is not None:  # the statistics the option was trained with, fixed from now on
+            stats = shift_scale(int(stats["count"]), stats["mean"].numpy(), stats["m2"].numpy())
 
         def act(obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
             with torch.no_grad():
                 x = torch.as_tensor(obs, dtype=torch.float32)
-                a = net(x if stats is None else standardise(x, stats)).numpy()
+                a = net(x if stats is None else standardised(x, *stats)).numpy()
             return np.clip(a, -bound, bound).astype(float)
 
         return act

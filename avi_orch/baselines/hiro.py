@@ -1,11 +1,14 @@
 """Baseline ``hiro``: two-level TD3 with relative subgoals and off-policy goal relabelling (Nachum et
-al. 2018), with the settings of the reference's rooms configs (facts §8.2). Rooms only.
+al. 2018), with the settings of the reference's rooms configs (facts §8.2) and, on the ant, HIRO's
+standard ones (``jobs/ant_maze_hiro.toml``).
 
-Every ``subgoal_every`` steps the high level picks a subgoal g, a displacement in
-``[−subgoal_range, subgoal_range]²`` from the current position; in between the subgoal follows the
-agent, ``g ← s + g − s'``, so it keeps pointing at the same place. The low level acts on (s, g) and
-is rewarded ``−‖s + g − s'‖``; the high level on s, rewarded with the sum of the environment's
-rewards over its steps (``−‖s' − centre(goal)‖`` each step, times ``reward_scale``). Both are TD3
+Every ``subgoal_every`` steps the high level picks a subgoal g, a displacement of the goal
+coordinates of the observation (``FinalTask``: the rooms' position; the ant's qpos[:15], its torso
+position, orientation and joint angles, as HIRO's ant) within ``±subgoal_range`` on the position
+(the ant's other 13 coordinates within HIRO's own ranges); in between the subgoal follows the agent,
+``g ← s + g − s'``, so it keeps pointing at the same place. The low level acts on (s, g) and is
+rewarded ``−‖s + g − s'‖``; the high level on s, rewarded with the sum of the environment's rewards
+over its steps (``−‖xy' − centre(goal)‖`` each step, times ``reward_scale``). Both are TD3
 (``learners.td3.TD3``: twin critics, target smoothing, delayed actor updates), trained as the agent
 goes: the low level every step, the high level every ``subgoal_every`` steps.
 
@@ -16,8 +19,9 @@ draws around it) under which the current low level was most likely to take the s
 
 The environment is the final task. ``env_variant = "avi"``: avi-orch's rooms (a collision ends the
 episode as a failure); ``"hiro"``: the variant the reference compared on (a blocked move is
-rejected, the state stays, the episode goes on). Success is the task's: the goal region entered
-without a collision within ``horizon + 1`` steps. Every env step counts as a sample.
+rejected, the state stays, the episode goes on); the ant has no collisions. Success is the task's:
+the goal region entered without a collision within ``horizon + 1`` steps. Every env step counts as
+a sample.
 """
 
 from __future__ import annotations
@@ -42,7 +46,8 @@ from avi_orch.learners.td3 import Actor as TD3Actor
 class HIROConfig:
     steps: int = setting(50_000, "Counted env steps per round (whole episodes).", gt=0)
     subgoal_every: int = setting(10, "Env steps between the high level's subgoals (the reference's 10).", gt=0)
-    subgoal_range: float = setting(8.0, "Subgoals are displacements in [−range, range]² (the reference's 8).", gt=0)
+    subgoal_range: float = setting(8.0, "Subgoals move the position by at most ±range per coordinate (the "
+                                        "reference's rooms: 8; HIRO's ant: 10).", gt=0)
     hidden: tuple[int, int] = setting((30, 30), "Both levels' actor and critic widths (the reference's 30-30).",
                                       gt=0, length=2)
     actor_lr: float = setting(1e-4, "Actors' Adam learning rate.", gt=0)
@@ -62,8 +67,47 @@ class HIROConfig:
     relabel: bool = setting(True, "Off-policy correction of sampled high-level transitions.")
     candidates: int = setting(8, "Relabelling: subgoals drawn around the achieved displacement (plus the "
                                  "stored one and the displacement).", ge=0)
-    env_variant: str = setting("avi", "A collision ends the episode (avi-orch's rooms), or a blocked move is "
-                                      "rejected and the episode goes on (HIRO's rooms).", choices=("avi", "hiro"))
+    env_variant: str = setting("avi", "Rooms: a collision ends the episode (avi-orch's rooms), or a blocked move "
+                                      "is rejected and the episode goes on (HIRO's rooms).", choices=("avi", "hiro"))
+
+
+ANT_SUBGOAL_RANGE = np.array([1.0, 1.0, 0.5, 1, 1, 1, 1, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3])
+"""HIRO's ant subgoal ranges over qpos[:15] (x, y, z, quaternion, 8 joint angles), x and y as
+multiples of ``subgoal_range`` (HIRO's: 10)."""
+
+
+class FinalTask:
+    """The final task as HIRO steps it, B episodes at once: simulator states, their observations,
+    and the goal coordinates (the first ``goal_dim`` of the observation) with their bounds."""
+
+    def __init__(self, problem: Any, cfg: HIROConfig) -> None:
+        self.problem, self.variant = problem, cfg.env_variant
+        self.rooms = hasattr(problem, "geometry")
+        if self.rooms:  # the state is the position, which is the observation
+            self.subgoal_bound = np.full(2, cfg.subgoal_range)
+        else:
+            self.subgoal_bound = ANT_SUBGOAL_RANGE * np.r_[cfg.subgoal_range, cfg.subgoal_range, np.ones(13)]
+        self.goal_dim = len(self.subgoal_bound)
+        self.obs_dim = int(problem.obs_dim)
+
+    def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return starts.astype(float) if self.rooms else self.problem.batch.reset(starts, rng)
+
+    def observe(self, state: np.ndarray, t: int) -> np.ndarray:
+        return state if self.rooms else self.problem.batch.obs(state, t)
+
+    def position(self, state: np.ndarray) -> np.ndarray:
+        return state if self.rooms else self.problem.batch.xy(state)
+
+    def step(self, state: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Next states and collisions: the rooms move (HIRO's variant keeps a blocked state where it
+        was, with no collision), the ant's MuJoCo step (never a collision)."""
+        if not self.rooms:
+            return self.problem.batch.step(state, a), np.zeros(len(state), dtype=bool)
+        s2, blocked = self.problem.geometry.step(state, a)
+        if self.variant == "hiro":
+            return np.where(blocked[:, None], state, s2), np.zeros(len(state), dtype=bool)
+        return s2, blocked
 
 
 class SubgoalBuffer(ReplayBuffer):
@@ -73,10 +117,11 @@ class SubgoalBuffer(ReplayBuffer):
     SEGMENT = ("seg_states", "seg_actions", "seg_len")
     FIELDS = ReplayBuffer.FIELDS + SEGMENT
 
-    def __init__(self, c: int, size: int, relabel: Any) -> None:
-        super().__init__(2, 2, size)
-        self.seg_states = np.zeros((size, c + 1, 2), np.float32)
-        self.seg_actions = np.zeros((size, c, 2), np.float32)
+    def __init__(self, c: int, size: int, relabel: Any, obs_dim: int = 2, goal_dim: int = 2,
+                 act_dim: int = 2) -> None:
+        super().__init__(obs_dim, goal_dim, size)
+        self.seg_states = np.zeros((size, c + 1, obs_dim), np.float32)
+        self.seg_actions = np.zeros((size, c, act_dim), np.float32)
         self.seg_len = np.zeros(size, np.int64)
         self.relabel = relabel
 
@@ -100,35 +145,38 @@ class Agent:
     """Both levels and their replay; ``state``/``load_state`` for rounds and checkpoints."""
 
     def __init__(self, problem: Any, cfg: HIROConfig, seed: int) -> None:
-        self.cfg, self.problem = cfg, problem
+        self.cfg, self.problem, self.task = cfg, problem, FinalTask(problem, cfg)
         self.action_bound = np.asarray(problem.action_scale, float)
-        self.subgoal_bound = np.full(2, cfg.subgoal_range)
+        self.subgoal_bound = self.task.subgoal_bound
+        obs_dim, goal_dim, act_dim = self.task.obs_dim, self.task.goal_dim, len(self.action_bound)
         base = TD3Config(hidden=cfg.hidden, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma,
                          tau=cfg.tau, target_every=2, actor_every=cfg.actor_every, batch_size=cfg.batch_size,
                          buffer_size=cfg.buffer_size, timeout_terminal=False)
         lo_cfg = replace(base, exploration_std=cfg.action_noise, target_noise=cfg.target_noise * float(
             self.action_bound.min()), target_noise_clip=cfg.target_noise_clip * float(self.action_bound.min()))
-        hi_cfg = replace(base, exploration_std=cfg.subgoal_noise, target_noise=cfg.target_noise * cfg.subgoal_range,
-                         target_noise_clip=cfg.target_noise_clip * cfg.subgoal_range)
-        self.lo = TD3(4, 2, self.action_bound, lo_cfg, seed)
-        self.hi = TD3(2, 2, self.subgoal_bound, hi_cfg, seed + 1)
-        self.hi.buffer = SubgoalBuffer(cfg.subgoal_every, cfg.buffer_size, self.relabel if cfg.relabel else None)
+        smallest = float(self.subgoal_bound.min())  # the ant's bounds differ: noise fits the smallest
+        hi_cfg = replace(base, exploration_std=cfg.subgoal_noise, target_noise=cfg.target_noise * smallest,
+                         target_noise_clip=cfg.target_noise_clip * smallest)
+        self.lo = TD3(obs_dim + goal_dim, act_dim, self.action_bound, lo_cfg, seed)
+        self.hi = TD3(obs_dim, goal_dim, self.subgoal_bound, hi_cfg, seed + 1)
+        self.hi.buffer = SubgoalBuffer(cfg.subgoal_every, cfg.buffer_size, self.relabel if cfg.relabel else None,
+                                       obs_dim, goal_dim, act_dim)
 
     def relabel(self, states: np.ndarray, actions: np.ndarray, lengths: np.ndarray, goals: np.ndarray,
                 rng: np.random.Generator) -> np.ndarray:
         """The candidate subgoal under which the current low level best reproduces the stored actions."""
         b, c = actions.shape[:2]
-        achieved = states[np.arange(b), lengths] - states[:, 0]
-        spread = 0.5 * self.cfg.subgoal_range
-        drawn = rng.normal(achieved[:, None], spread, size=(b, self.cfg.candidates, 2))
-        cands = np.clip(np.concatenate([goals[:, None], achieved[:, None], drawn], axis=1),
-                        -self.cfg.subgoal_range, self.cfg.subgoal_range)  # (b, k, 2)
+        d, bound = self.task.goal_dim, self.subgoal_bound
+        achieved = states[np.arange(b), lengths, :d] - states[:, 0, :d]
+        drawn = rng.normal(achieved[:, None], 0.5 * bound, size=(b, self.cfg.candidates, d))
+        cands = np.clip(np.concatenate([goals[:, None], achieved[:, None], drawn], axis=1), -bound, bound)  # (b, k, d)
         k = cands.shape[1]
         # the subgoal each candidate implies along the segment: g_{i+1} = s_i + g_i - s_{i+1}
-        g = cands[:, :, None, :] + (states[:, None, :1] - states[:, None, :c])  # (b, k, c, 2)
-        obs = np.concatenate([np.broadcast_to(states[:, None, :c], g.shape), g], axis=-1)
+        g = cands[:, :, None, :] + (states[:, None, :1, :d] - states[:, None, :c, :d])  # (b, k, c, d)
+        seen = np.broadcast_to(states[:, None, :c], (b, k, c, states.shape[-1]))
+        obs = np.concatenate([seen, g], axis=-1).reshape(-1, states.shape[-1] + d)
         with torch.no_grad():
-            pred = self.lo.actor(torch.from_numpy(obs.reshape(-1, 4).astype(np.float32))).numpy().reshape(b, k, c, 2)
+            pred = self.lo.actor(torch.from_numpy(obs.astype(np.float32))).numpy().reshape(b, k, c, -1)
         err = (((pred - actions[:, None]) / self.action_bound) ** 2).sum(-1)  # (b, k, c)
         mask = np.arange(c)[None, None, :] < lengths[:, None, None]
         best = np.argmax(-(err * mask).sum(-1), axis=1)
@@ -149,20 +197,15 @@ class Agent:
             self.hi.buffer.load({k[3:]: v for k, v in replay.items() if k.startswith("hi_")})
 
 
-def _env_step(problem: Any, s: np.ndarray, a: np.ndarray, variant: str) -> tuple[np.ndarray, np.ndarray]:
-    """The rooms move of B states; HIRO's variant keeps a blocked state where it was (no crash)."""
-    s2, blocked = problem.geometry.step(s, a)
-    if variant == "hiro":
-        return np.where(blocked[:, None], s, s2), np.zeros(len(s), dtype=bool)
-    return s2, blocked
-
-
-def episode(agent: Agent, start: np.ndarray, train: bool, counter: list[int] | None = None) -> dict[str, float]:
+def episode(agent: Agent, start: np.ndarray, rng: np.random.Generator, train: bool,
+            counter: list[int] | None = None) -> dict[str, float]:
     """One final-task episode (exploring and training when ``train``); its statistics."""
-    cfg, problem = agent.cfg, agent.problem
+    cfg, problem, task = agent.cfg, agent.problem, agent.task
     regions, centre = problem.regions, problem.regions.centres[problem.regions.goal]
-    s = start.astype(float)
-    region = int(regions.locate(s[None])[0])
+    d = task.goal_dim
+    state = task.reset(start[None], rng)
+    s = task.observe(state, 0)[0]
+    region = int(regions.locate(task.position(state))[0])
     c = cfg.subgoal_every
     losses: list[dict[str, float]] = []
     reached = crashed = False
@@ -172,15 +215,15 @@ def episode(agent: Agent, start: np.ndarray, train: bool, counter: list[int] | N
             goal = agent.hi.act(s, explore=train)
             seg_start, seg_goal, seg_states, seg_actions, seg_reward = s.copy(), goal.copy(), [s.copy()], [], 0.0
         a = agent.lo.act(np.concatenate([s, goal]), explore=train)
-        s2, blocked = _env_step(problem, s[None], a[None], cfg.env_variant)
-        s2, crash = s2[0], bool(blocked[0])
-        new_region = int(regions.locate(s2[None])[0])
+        state, blocked = task.step(state, a[None])
+        s2, crash, xy = task.observe(state, t + 1)[0], bool(blocked[0]), task.position(state)
+        new_region = int(regions.locate(xy)[0])
         reached = not crash and new_region == regions.goal and region != regions.goal
         crashed, region = crash, new_region
-        reward = -float(np.linalg.norm(s2 - centre))
+        reward = -float(np.linalg.norm(xy[0] - centre))
         ret += reward
         end = crashed or reached or t == problem.horizon
-        next_goal = s + goal - s2
+        next_goal = s[:d] + goal - s2[:d]
         if train:
             counter[0] += 1
             agent.lo.buffer.add(np.concatenate([s, goal]), a, -float(np.linalg.norm(next_goal)),
@@ -200,7 +243,8 @@ def episode(agent: Agent, start: np.ndarray, train: bool, counter: list[int] | N
             break
     crit = [x["critic_loss"] for x in losses]
     return {"length": t + 1, "return": ret, "success": float(reached), "crash": float(crashed),
-            "distance": float(np.linalg.norm(s - centre)), "critic_loss": float(np.mean(crit)) if crit else np.nan}
+            "distance": float(np.linalg.norm(task.position(state)[0] - centre)),
+            "critic_loss": float(np.mean(crit)) if crit else np.nan}
 
 
 class HIRO(Learner):
@@ -227,7 +271,7 @@ class HIRO(Learner):
             agent.load_state(job.previous, job.carried["replay"], rngs=False)
         last = counter[0]
         while counter[0] < cfg.steps:
-            stats = episode(agent, job.starts(1, agent.lo.rng)[0], True, counter)
+            stats = episode(agent, job.starts(1, agent.lo.rng)[0], agent.lo.rng, True, counter)
             history.append({"episode": len(history) + 1, "steps": counter[0], **stats})
             saved = job.checkpoint_steps > 0 and counter[0] - last >= job.checkpoint_steps and counter[0] < cfg.steps
             if saved:
@@ -256,20 +300,24 @@ class HIRO(Learner):
         """The deterministic two-level policy in the final task, all episodes advancing together."""
         state, = states
         saved = json.loads(state["config"])
-        c, variant = int(saved["subgoal_every"]), saved["env_variant"]
+        c = int(saved["subgoal_every"])
+        task = FinalTask(problem, HIROConfig(subgoal_range=float(saved["subgoal_range"]),
+                                             env_variant=saved["env_variant"]))
+        d = task.goal_dim
         lo = self._actor(state["lo"]["actor"], problem.action_scale)
-        hi = self._actor(state["hi"]["actor"], np.full(2, float(saved["subgoal_range"])))
-        episodes = Episodes(problem, starts)
-        s = episodes.s
-        goal = np.zeros((len(starts), 2))
+        hi = self._actor(state["hi"]["actor"], task.subgoal_bound)
+        sim = task.reset(starts, rng)
+        episodes = Episodes(problem, task.position(sim))
+        goal = np.zeros((len(starts), d))
         for t in range(problem.horizon + 1):
             live = episodes.live()
+            s = task.observe(sim[live], t)
             if t % c == 0:
-                goal[live] = hi(s[live])
-            a = np.clip(lo(np.concatenate([s[live], goal[live]], axis=1)), -problem.action_scale, problem.action_scale)
-            s2, blocked = _env_step(problem, s[live], a, variant)
-            goal[live] = s[live] + goal[live] - s2
-            if not episodes.move(live, s2, blocked):
+                goal[live] = hi(s)
+            a = np.clip(lo(np.concatenate([s, goal[live]], axis=1)), -problem.action_scale, problem.action_scale)
+            sim[live], blocked = task.step(sim[live], a)
+            goal[live] = s[:, :d] + goal[live] - task.observe(sim[live], t + 1)[:, :d]
+            if not episodes.move(live, task.position(sim[live]), blocked):
                 break
         return episodes.rollouts()
 

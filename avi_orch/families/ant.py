@@ -149,7 +149,7 @@ class AntEdgeEnv(EdgeMDP):
 class AntFamily(Family):
     name = "ant"
     default_learner = "td3"
-    algorithms = ("a-avi", "flat")  # R-AVI's bound estimation is validated for the rooms only
+    algorithms = ("a-avi", "flat", "hiro")  # R-AVI's bound estimation is validated for the rooms only
     map_module = "avi_orch.families.ant_map"
 
     def parse(self, raw: dict[str, Any]) -> EnvSection:

@@ -81,7 +81,7 @@ def test_task_checks_for_spectrl():
                                                                                        '[learner]\nkind = "spectrl"'))
     with pytest.raises(ValueError, match=r"learner.spec: route 1: '9,x' is not a point"):
         parse_task(text.replace('spec = "9,4 14,9 | 9,14 14,9"', 'spec = "9,x"'))
-    with pytest.raises(ValueError, match="algorithm: ant tasks support a-avi, flat only"):
+    with pytest.raises(ValueError, match="algorithm: ant tasks support a-avi, flat, hiro only"):
         parse_task((JOBS / "ant_maze_smoke.toml").read_text().replace('algorithm = "a-avi"', 'algorithm = "spectrl"'))
 
 

@@ -82,7 +82,7 @@ class FinalTask:
 
     def __init__(self, problem: Any, cfg: HIROConfig) -> None:
         self.problem, self.variant = problem, cfg.env_variant
-        self.rooms = hasattr(problem, "geometry")
+        self.rooms = hasattr(problem, "geometry")  # a rooms problem; else the ant's, with its ``batch``
         if self.rooms:  # the state is the position, which is the observation
             self.subgoal_bound = np.full(2, cfg.subgoal_range)
         else:
@@ -117,8 +117,7 @@ class SubgoalBuffer(ReplayBuffer):
     SEGMENT = ("seg_states", "seg_actions", "seg_len")
     FIELDS = ReplayBuffer.FIELDS + SEGMENT
 
-    def __init__(self, c: int, size: int, relabel: Any, obs_dim: int = 2, goal_dim: int = 2,
-                 act_dim: int = 2) -> None:
+    def __init__(self, c: int, size: int, relabel: Any, obs_dim: int, goal_dim: int, act_dim: int) -> None:
         super().__init__(obs_dim, goal_dim, size)
         self.seg_states = np.zeros((size, c + 1, obs_dim), np.float32)
         self.seg_actions = np.zeros((size, c, act_dim), np.float32)

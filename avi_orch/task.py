@@ -168,7 +168,8 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
         raise TaskError(f"learner.env_variant: {kind} tasks have no blocked moves; \"hiro\" is HIRO's rooms, "
                         "write env_variant = \"avi\" or remove it")
     if learner_kind == "spectrl":  # the reference's spec of a built-in layout, made explicit (job identity)
-        learner = replace(learner, spec=spec_of(learner.spec, getattr(section.env.layout, "name", None)))
+        built_in = getattr(section.env, "maze", None) or getattr(getattr(section.env, "layout", None), "name", None)
+        learner = replace(learner, spec=spec_of(learner.spec, built_in))
     return Task(name=name, seed=seed, algorithm=algorithm, family=kind, env=section.env, regions=regions,
                 edges=edges, horizon=section.horizon, option_horizon=section.option_horizon, gamma=section.gamma,
                 learner_kind=learner_kind, learner=learner,

@@ -1,6 +1,7 @@
-"""Final-task episodes of the rooms for the whole-task baselines whose policies keep their own state
-(SpectRL's monitor, HIRO's subgoal): B episodes advancing together, each ending on a collision or on
-entering the goal region, at most ``horizon + 1`` steps (the rooms family's ``task_rollouts`` rules)."""
+"""Final-task episodes for the whole-task baselines whose policies keep their own state (SpectRL's
+monitor, HIRO's subgoal): B episodes advancing together, each ending on a collision or on entering
+the goal region, at most ``horizon + 1`` steps (the families' ``task_rollouts`` rules). The family
+steps them (``Problem.sim_step``); ``Episodes`` keeps the score from their positions."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from avi_orch.families.base import TaskRollouts
 
 
 class Episodes:
+    """The bookkeeping of B episodes from their positions: ``move`` after each step."""
+
     def __init__(self, problem: Any, starts: np.ndarray) -> None:
         self.problem, self.regions = problem, problem.regions
         b = len(starts)

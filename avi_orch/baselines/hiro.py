@@ -3,8 +3,8 @@ al. 2018), with the settings of the reference's rooms configs (facts §8.2) and,
 standard ones (``jobs/ant_maze_hiro.toml``).
 
 Every ``subgoal_every`` steps the high level picks a subgoal g, a displacement of the goal
-coordinates of the observation (``FinalTask``: the rooms' position; the ant's qpos[:15], its torso
-position, orientation and joint angles, as HIRO's ant) within ``±subgoal_range`` on the position
+coordinates of the observation (``Problem.goal_space``: the rooms' position; the ant's qpos[:15], its
+torso position, orientation and joint angles, as HIRO's ant) within ``±subgoal_range`` on the position
 (the ant's other 13 coordinates within HIRO's own ranges); in between the subgoal follows the agent,
 ``g ← s + g − s'``, so it keeps pointing at the same place. The low level acts on (s, g) and is
 rewarded ``−‖s + g − s'‖``; the high level on s, rewarded with the sum of the environment's rewards
@@ -71,45 +71,6 @@ class HIROConfig:
                                       "is rejected and the episode goes on (HIRO's rooms).", choices=("avi", "hiro"))
 
 
-ANT_SUBGOAL_RANGE = np.array([1.0, 1.0, 0.5, 1, 1, 1, 1, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3])
-"""HIRO's ant subgoal ranges over qpos[:15] (x, y, z, quaternion, 8 joint angles), x and y as
-multiples of ``subgoal_range`` (HIRO's: 10)."""
-
-
-class FinalTask:
-    """The final task as HIRO steps it, B episodes at once: simulator states, their observations,
-    and the goal coordinates (the first ``goal_dim`` of the observation) with their bounds."""
-
-    def __init__(self, problem: Any, cfg: HIROConfig) -> None:
-        self.problem, self.variant = problem, cfg.env_variant
-        self.rooms = hasattr(problem, "geometry")  # a rooms problem; else the ant's, with its ``batch``
-        if self.rooms:  # the state is the position, which is the observation
-            self.subgoal_bound = np.full(2, cfg.subgoal_range)
-        else:
-            self.subgoal_bound = ANT_SUBGOAL_RANGE * np.r_[cfg.subgoal_range, cfg.subgoal_range, np.ones(13)]
-        self.goal_dim = len(self.subgoal_bound)
-        self.obs_dim = int(problem.obs_dim)
-
-    def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return starts.astype(float) if self.rooms else self.problem.batch.reset(starts, rng)
-
-    def observe(self, state: np.ndarray, t: int) -> np.ndarray:
-        return state if self.rooms else self.problem.batch.obs(state, t)
-
-    def position(self, state: np.ndarray) -> np.ndarray:
-        return state if self.rooms else self.problem.batch.xy(state)
-
-    def step(self, state: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Next states and collisions: the rooms move (HIRO's variant keeps a blocked state where it
-        was, with no collision), the ant's MuJoCo step (never a collision)."""
-        if not self.rooms:
-            return self.problem.batch.step(state, a), np.zeros(len(state), dtype=bool)
-        s2, blocked = self.problem.geometry.step(state, a)
-        if self.variant == "hiro":
-            return np.where(blocked[:, None], state, s2), np.zeros(len(state), dtype=bool)
-        return s2, blocked
-
-
 class SubgoalBuffer(ReplayBuffer):
     """High-level replay: (s_t, g_t, scaled reward sum, s_{t+c}, done) plus the segment's low-level
     states and actions, for relabelling. ``sample`` hands TD3 the relabelled batch."""
@@ -144,10 +105,10 @@ class Agent:
     """Both levels and their replay; ``state``/``load_state`` for rounds and checkpoints."""
 
     def __init__(self, problem: Any, cfg: HIROConfig, seed: int) -> None:
-        self.cfg, self.problem, self.task = cfg, problem, FinalTask(problem, cfg)
+        self.cfg, self.problem, self.reject = cfg, problem, cfg.env_variant == "hiro"
         self.action_bound = np.asarray(problem.action_scale, float)
-        self.subgoal_bound = self.task.subgoal_bound
-        obs_dim, goal_dim, act_dim = self.task.obs_dim, self.task.goal_dim, len(self.action_bound)
+        self.subgoal_bound = problem.goal_space(cfg.subgoal_range)
+        obs_dim, goal_dim, act_dim = problem.obs_dim, len(self.subgoal_bound), len(self.action_bound)
         base = TD3Config(hidden=cfg.hidden, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma,
                          tau=cfg.tau, target_every=2, actor_every=cfg.actor_every, batch_size=cfg.batch_size,
                          buffer_size=cfg.buffer_size, timeout_terminal=False)
@@ -165,7 +126,7 @@ class Agent:
                 rng: np.random.Generator) -> np.ndarray:
         """The candidate subgoal under which the current low level best reproduces the stored actions."""
         b, c = actions.shape[:2]
-        d, bound = self.task.goal_dim, self.subgoal_bound
+        d, bound = len(self.subgoal_bound), self.subgoal_bound
         achieved = states[np.arange(b), lengths, :d] - states[:, 0, :d]
         drawn = rng.normal(achieved[:, None], 0.5 * bound, size=(b, self.cfg.candidates, d))
         cands = np.clip(np.concatenate([goals[:, None], achieved[:, None], drawn], axis=1), -bound, bound)  # (b, k, d)
@@ -199,12 +160,12 @@ class Agent:
 def episode(agent: Agent, start: np.ndarray, rng: np.random.Generator, train: bool,
             counter: list[int] | None = None) -> dict[str, float]:
     """One final-task episode (exploring and training when ``train``); its statistics."""
-    cfg, problem, task = agent.cfg, agent.problem, agent.task
+    cfg, problem = agent.cfg, agent.problem
     regions, centre = problem.regions, problem.regions.centres[problem.regions.goal]
-    d = task.goal_dim
-    state = task.reset(start[None], rng)
-    s = task.observe(state, 0)[0]
-    region = int(regions.locate(task.position(state))[0])
+    d = len(agent.subgoal_bound)
+    state = problem.sim_reset(start[None], rng)
+    s = problem.sim_observe(state, 0)[0]
+    region = int(regions.locate(problem.sim_position(state))[0])
     c = cfg.subgoal_every
     losses: list[dict[str, float]] = []
     reached = crashed = False
@@ -214,8 +175,8 @@ def episode(agent: Agent, start: np.ndarray, rng: np.random.Generator, train: bo
             goal = agent.hi.act(s, explore=train)
             seg_start, seg_goal, seg_states, seg_actions, seg_reward = s.copy(), goal.copy(), [s.copy()], [], 0.0
         a = agent.lo.act(np.concatenate([s, goal]), explore=train)
-        state, blocked = task.step(state, a[None])
-        s2, crash, xy = task.observe(state, t + 1)[0], bool(blocked[0]), task.position(state)
+        state, blocked = problem.sim_step(state, a[None], agent.reject)
+        s2, crash, xy = problem.sim_observe(state, t + 1)[0], bool(blocked[0]), problem.sim_position(state)
         new_region = int(regions.locate(xy)[0])
         reached = not crash and new_region == regions.goal and region != regions.goal
         crashed, region = crash, new_region
@@ -242,7 +203,7 @@ def episode(agent: Agent, start: np.ndarray, rng: np.random.Generator, train: bo
             break
     crit = [x["critic_loss"] for x in losses]
     return {"length": t + 1, "return": ret, "success": float(reached), "crash": float(crashed),
-            "distance": float(np.linalg.norm(task.position(state)[0] - centre)),
+            "distance": float(np.linalg.norm(problem.sim_position(state)[0] - centre)),
             "critic_loss": float(np.mean(crit)) if crit else np.nan}
 
 
@@ -300,23 +261,22 @@ class HIRO(Learner):
         state, = states
         saved = json.loads(state["config"])
         c = int(saved["subgoal_every"])
-        task = FinalTask(problem, HIROConfig(subgoal_range=float(saved["subgoal_range"]),
-                                             env_variant=saved["env_variant"]))
-        d = task.goal_dim
+        reject, bound = saved["env_variant"] == "hiro", problem.goal_space(float(saved["subgoal_range"]))
+        d = len(bound)
         lo = self._actor(state["lo"]["actor"], problem.action_scale)
-        hi = self._actor(state["hi"]["actor"], task.subgoal_bound)
-        sim = task.reset(starts, rng)
-        episodes = Episodes(problem, task.position(sim))
+        hi = self._actor(state["hi"]["actor"], bound)
+        sim = problem.sim_reset(starts, rng)
+        episodes = Episodes(problem, problem.sim_position(sim))
         goal = np.zeros((len(starts), d))
         for t in range(problem.horizon + 1):
             live = episodes.live()
-            s = task.observe(sim[live], t)
+            s = problem.sim_observe(sim[live], t)
             if t % c == 0:
                 goal[live] = hi(s)
             a = np.clip(lo(np.concatenate([s, goal[live]], axis=1)), -problem.action_scale, problem.action_scale)
-            sim[live], blocked = task.step(sim[live], a)
-            goal[live] = s[:, :d] + goal[live] - task.observe(sim[live], t + 1)[:, :d]
-            if not episodes.move(live, task.position(sim[live]), blocked):
+            sim[live], blocked = problem.sim_step(sim[live], a, reject)
+            goal[live] = s[:, :d] + goal[live] - problem.sim_observe(sim[live], t + 1)[:, :d]
+            if not episodes.move(live, problem.sim_position(sim[live]), blocked):
                 break
         return episodes.rollouts()
 

@@ -7,10 +7,15 @@ import re
 
 from avi_orch.config import ConfigError
 
-# facts §8.1, with Q14 fixed (the last 16-Rooms waypoint is (34, 29))
+# facts §8.1, with Q14 fixed (the last 16-Rooms waypoint is (34, 29)); the ant mazes' (by maze name) with
+# their goals' err: 1 on AntMaze (its last goal fixed as Q14: the code's reach(0., 16.) makes 16 the err),
+# 0.5 on AntPush and AntFall
 REFERENCE_SPECS = {
     "nine-rooms": "9,4 14,9 14,19 19,24 | 9,4 19,4 24,9 24,19 19,24",
     "sixteen-rooms": "9,4 19,4 24,9 24,19 24,29 29,34 | 9,4 19,4 29,4 34,9 34,19 34,29 29,34",
+    "AntMaze": "14,2 14,14 0,16",
+    "AntPush": "-9.5,9.5 -2,9.5 0,19",
+    "AntFall": "8,2.5 8,12.5 8,23 0,27",
 }
 _POINT = re.compile(r"^(-?\d{1,6}(?:\.\d{1,6})?),(-?\d{1,6}(?:\.\d{1,6})?)$")
 MAX_ROUTES, MAX_POINTS = 64, 1024
@@ -40,5 +45,5 @@ def spec_of(spec: str, layout_name: str | None) -> str:
         return spec
     if layout_name in REFERENCE_SPECS:
         return REFERENCE_SPECS[layout_name]
-    raise ConfigError(f"learner.spec: no reference spec for layout {layout_name!r}; give the routes, "
+    raise ConfigError(f"learner.spec: no reference spec for {layout_name!r}; give the routes, "
                       "e.g. spec = \"9,4 14,9 19,24\"")

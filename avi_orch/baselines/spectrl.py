@@ -1,5 +1,6 @@
 """Baseline ``spectrl``: the task as a specification of reach goals, learned by ARS over the product of
-the environment and the specification's monitor (Jothimurugan et al. 2019; facts §8.1). Rooms only.
+the environment and the specification's monitor (Jothimurugan et al. 2019; facts §8.1), in the rooms
+and in the ant mazes (the reference's ant specs and settings: ``jobs/ant_maze_spectrl.toml``).
 
 The specification is sequenced and chosen reach goals, written as routes: ``"9,4 14,9 14,19 19,24 |
 9,4 19,4 24,9 24,19 19,24"`` is the reference's 9-Rooms spec ``reach (9,4); choose(reach (14,9);
@@ -13,7 +14,9 @@ move on to a child), and the first enabled one from there, cyclically, is taken 
 "choice"``, as the reference; ``"greedy"`` always tries the children first, the reference's
 "deterministic" variant). A transition to a child is enabled when its goal's margin is positive.
 
-The policy is one tanh MLP per monitor state on (x, y, register); ARS (``directions`` ± pairs, the
+The policy is one tanh MLP per monitor state on (observation, register), the observation being the
+rooms' (x, y) or the ant's 30 (34) numbers; reach goals are points of the position (x, y), and the
+ant has no collisions. ARS (``directions`` ± pairs, the
 ``top`` best, step ``α·ν/(b·σ_R)``, the reference's) perturbs all of them together, and all 2N
 rollouts advance in one batched step. The objective of a rollout is the reference's shaped reward:
 the register if the spec is satisfied, else, over the states spent in the last monitor state q,
@@ -26,7 +29,8 @@ the evaluation runs.
 Deliberate differences from the reference, each a setting or stated here:
 
 * the 16-Rooms spec's last waypoint is ``(34, 29)`` (Q14: the code passes ``34.0, 29.0`` as goal and
-  err, which fails when evaluated);
+  err, which fails when evaluated); the AntMaze spec's last is ``(0, 16)`` with ``err = 1``, where the
+  code's ``reach(0., 16.)`` has the same slip;
 * ``normalization = "per-dimension"`` (fixes Q1 as for ARS); ``"reference"`` is SpectRL's normaliser
   (one shift and scale from the sum of all coordinates, the second moment starting at ones);
 * routes are a prefix tree, so a spec whose branches join again (``seq(choose(a, b), c)``) has one
@@ -66,7 +70,8 @@ from avi_orch.learners.sampling import standard_normal
 @dataclass(frozen=True)
 class SpectRLConfig:
     spec: str = setting("", "Routes of reach goals, `x,y` points separated by spaces, routes by `|` (empty: the "
-                            "reference's spec of the built-in `nine-rooms` or `sixteen-rooms` layout).")
+                            "reference's spec of the built-in `nine-rooms` or `sixteen-rooms` layout, or of the "
+                            "ant's maze).")
     err: float = setting(1.0, "A goal is reached within this L∞ distance (the reference's 1: the door square).",
                          gt=0)
     iterations: int = setting(500, "ARS iterations per round (the reference: 50,000 in all on 9-Rooms, 80,000 "
@@ -190,7 +195,7 @@ def network_size(sizes: tuple[int, ...]) -> int:
 
 
 class MonitorPolicies:
-    """One tanh MLP per monitor state on (x, y, register), outputs (v, θ, transition scores);
+    """One tanh MLP per monitor state on (observation, register), outputs (action, transition scores);
     ``thetas`` (P, M·D): rollout i runs ``thetas[i]`` (P = 1: one policy for all). ``mlp`` holds the
     widths, the action scale and the normaliser."""
 
@@ -210,20 +215,22 @@ class MonitorPolicies:
 
 def product_rollouts(problem: Any, monitor: Monitor, policies: MonitorPolicies, starts: np.ndarray, err: float,
                      greedy: bool, bound: float = 0.0, keep_visited: bool = False,
-                     visit_rows: int | None = None) -> ProductRollouts:
+                     visit_rows: int | None = None, rng: np.random.Generator | None = None) -> ProductRollouts:
     """B = len(starts) episodes of the final task with the monitor beside them, all advancing together
-    (``err``, ``greedy``, ``bound``: the config's ``err``, ``monitor == "greedy"``, ``local_reward_bound``)."""
-    geometry, regions = problem.geometry, problem.regions
+    (``err``, ``greedy``, ``bound``: the config's ``err``, ``monitor == "greedy"``, ``local_reward_bound``;
+    ``rng``: the ant's reset noise)."""
     if getattr(problem, "engine", "numpy") == "compiled":
         mlp = policies.mlp
         out = rooms_kernels.product_rollouts(
-            geometry, regions, mlp.sizes, policies.thetas.reshape(len(policies.thetas), -1), mlp.obs_mean,
-            mlp.obs_std, mlp.action_scale, starts, problem.horizon + 1, monitor.goals, monitor.children,
+            problem.geometry, problem.regions, mlp.sizes, policies.thetas.reshape(len(policies.thetas), -1),
+            mlp.obs_mean, mlp.obs_std, mlp.action_scale, starts, problem.horizon + 1, monitor.goals, monitor.children,
             monitor.depth, err, bound, greedy, keep_visited, len(starts) if visit_rows is None else visit_rows)
         return ProductRollouts(*out)
     b = len(starts)
-    episodes = Episodes(problem, starts)
-    s = episodes.s  # moved in place by ``episodes``
+    sim = problem.sim_reset(starts, rng)
+    episodes = Episodes(problem, problem.sim_position(sim))
+    s = episodes.s  # the positions, moved in place by ``episodes``: what the monitor reads
+    act = len(problem.action_scale)
     q = np.zeros(b, dtype=np.int64)
     reg = np.full(b, err)
     best = np.full(b, -np.inf)  # shaped value over the states spent in the current monitor state
@@ -232,26 +239,29 @@ def product_rollouts(problem: Any, monitor: Monitor, policies: MonitorPolicies, 
     def monitor_step(live: np.ndarray, out: np.ndarray) -> None:
         val = monitor.shaped(s[live], q[live], reg[live], err, bound)
         best[live] = np.maximum(best[live], val)
-        q2, reg[live] = monitor.step(s[live], q[live], reg[live], None if greedy else out[:, 2:], err)
+        q2, reg[live] = monitor.step(s[live], q[live], reg[live], None if greedy else out[:, act:], err)
         best[live] = np.where(q2 != q[live], -np.inf, best[live])  # a new monitor state: its own maximum
         q[live] = q2
 
-    for _ in range(problem.horizon + 1):
+    for t in range(problem.horizon + 1):
         live = episodes.live()
-        obs = np.column_stack([s[live], reg[live]])
+        obs = np.column_stack([problem.sim_observe(sim[live], t), reg[live]])
         if keep_visited:  # the inputs of the first ``visit_rows`` rollouts (the training ones)
             visited.append(obs if visit_rows is None else obs[live < visit_rows])
         out = policies(obs, q[live], live)
         monitor_step(live, out)  # the monitor reads the state the action is taken in, as the reference
-        if not episodes.move(live, *geometry.step(s[live], out[:, :2])):
+        sim[live], blocked = problem.sim_step(sim[live], out[:, :act])
+        if not episodes.move(live, problem.sim_position(sim[live]), blocked):
             break
     everyone = np.arange(b)
+    final_obs = np.column_stack([problem.sim_observe(sim, episodes.steps), reg])
     for _ in range(2):  # the reference's wrapper repeats the final state twice for the monitor
-        monitor_step(everyone, policies(np.column_stack([s, reg]), q, everyone))
+        final_obs[:, -1] = reg
+        monitor_step(everyone, policies(final_obs, q, everyone))
     final = monitor.final[q]
     objective = np.where(final, reg, best)
     return ProductRollouts(objective, final, episodes.reached, episodes.crashed, episodes.steps,
-                           np.concatenate(visited) if keep_visited else np.empty((0, 3)))
+                           np.concatenate(visited) if keep_visited else np.empty((0, problem.obs_dim + 1)))
 
 
 class SpectRLReferenceStats(ReferenceStats):
@@ -290,7 +300,7 @@ class SpectRL(Learner):
         problem = job.problem
         monitor = Monitor.from_routes(parse_routes(cfg.spec))
         rng = np.random.default_rng(job.seed)
-        sizes = (3, *cfg.hidden, 2 + monitor.n_choices)
+        sizes = (problem.obs_dim + 1, *cfg.hidden, len(problem.action_scale) + monitor.n_choices)
         scale = np.concatenate([problem.action_scale, np.ones(monitor.n_choices)])
         state = self._restore(job, rng)
         resumed_from = None if state is None else int(state["done"])
@@ -299,7 +309,7 @@ class SpectRL(Learner):
                      else self._initial(sizes, scale, monitor, cfg, rng))
             state |= {"done": 0, "samples_round": 0, "trace": np.zeros((cfg.iterations, len(TRACE)))}
         mlp = MLPPolicy(sizes, scale, np.zeros(0), *state["norm"])
-        stats = self._stats(cfg, state)
+        stats = self._stats(cfg, state, sizes[0])
         greedy = cfg.monitor == "greedy"
         n, b = cfg.directions, cfg.top
         theta = state["theta"]
@@ -317,7 +327,7 @@ class SpectRL(Learner):
             thetas[2 * n:] = theta
             ro = product_rollouts(problem, monitor, MonitorPolicies(mlp, monitor.n_states, thetas[:2 * n + test_rows]),
                                   starts(2 * n + test_rows), cfg.err, greedy, cfg.local_reward_bound,
-                                  keep_visited=stats is not None, visit_rows=2 * n)
+                                  keep_visited=stats is not None, visit_rows=2 * n, rng=rng)
             test = self._tested(state, theta, mlp, ro.objective[2 * n:], ro.satisfied[2 * n:], cfg) if test_rows \
                 else (np.nan, np.nan)
             theta = theta + ars_update(delta, ro.objective[:n], ro.objective[n:2 * n], b,
@@ -339,7 +349,7 @@ class SpectRL(Learner):
             job.report(lambda r=record: r, saved)
         if not state["tested"]:  # the round's last policy, tested alone
             ro = product_rollouts(problem, monitor, MonitorPolicies(mlp, monitor.n_states, theta[None]), starts(t),
-                                  cfg.err, greedy, cfg.local_reward_bound)
+                                  cfg.err, greedy, cfg.local_reward_bound, rng=rng)
             self._tested(state, theta, mlp, ro.objective, ro.satisfied, cfg)
             state["tested"] = True
         trace = pd.DataFrame(state["trace"], columns=list(TRACE)).assign(iteration=np.arange(1, cfg.iterations + 1))
@@ -377,8 +387,8 @@ class SpectRL(Learner):
                 "best_success": -1.0, "best_objective": -np.inf, "stats": None, "tested": False}
 
     @staticmethod
-    def _stats(cfg: SpectRLConfig, state: dict[str, Any]) -> RunningStats | None:
-        stats = _normaliser(cfg.normalization, 3)
+    def _stats(cfg: SpectRLConfig, state: dict[str, Any], dim: int) -> RunningStats | None:
+        stats = _normaliser(cfg.normalization, dim)
         if stats is not None and state.get("stats") is not None:
             stats.n, total, total_sq = state["stats"]
             stats.total, stats.total_sq = np.array(total, float), np.array(total_sq, float)
@@ -446,7 +456,7 @@ class SpectRL(Learner):
         mlp = MLPPolicy(tuple(p["sizes"]), p["action_scale"].numpy(), np.zeros(0), p["best_obs_mean"].numpy(),
                         p["best_obs_std"].numpy())
         ro = product_rollouts(problem, monitor, MonitorPolicies(mlp, monitor.n_states, p["best_theta"].numpy()[None]),
-                              starts, float(p["err"]), bool(p["greedy"]))
+                              starts, float(p["err"]), bool(p["greedy"]), rng=rng)
         return TaskRollouts(ro.reached, ro.steps, ro.crashed)
 
 

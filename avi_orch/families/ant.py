@@ -24,6 +24,7 @@ if TYPE_CHECKING:
     from avi_orch.task import Task
 
 ACTION_BOUND = 30.0
+HIRO_SUBGOAL_RANGE = np.array([0.5, 1, 1, 1, 1, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3, 0.5, 0.3])  # z, quaternion, joints
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,24 @@ class AntProblem(Problem):
                 break
         return TaskRollouts(reached, steps, np.zeros(b, dtype=bool), np.stack(path) if path is not None else None)
 
+    # the state is the physics (``AntBatch``); the ant never collides
+    def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        return self.batch.reset(starts, rng)
+
+    def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
+        return self.batch.obs(state, t)
+
+    def sim_position(self, state: np.ndarray) -> np.ndarray:
+        return self.batch.xy(state)
+
+    def sim_step(self, state: np.ndarray, actions: np.ndarray,
+                 reject_blocked: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        return self.batch.step(state, actions), np.zeros(len(state), dtype=bool)
+
+    def goal_space(self, position_range: float) -> np.ndarray:
+        """HIRO's ant subgoal: qpos[:15] (torso x, y, z, orientation quaternion, 8 joint angles)."""
+        return np.r_[position_range, position_range, HIRO_SUBGOAL_RANGE]
+
     def edge_env(self, source: int, target: int, penalty: float = 0.0) -> AntEdgeEnv:
         return AntEdgeEnv(self, source, target, penalty if MAZES[self.maze].block == "push" else 0.0)
 
@@ -149,7 +168,7 @@ class AntEdgeEnv(EdgeMDP):
 class AntFamily(Family):
     name = "ant"
     default_learner = "td3"
-    algorithms = ("a-avi", "flat", "hiro")  # R-AVI's bound estimation is validated for the rooms only
+    algorithms = ("a-avi", "flat", "spectrl", "hiro")  # R-AVI's bound estimation is validated for the rooms only
     map_module = "avi_orch.families.ant_map"
 
     def parse(self, raw: dict[str, Any]) -> EnvSection:

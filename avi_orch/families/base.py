@@ -170,6 +170,31 @@ class Problem(ABC):
         """Edge source → target's training MDP, one transition at a time; ``penalty`` weighs the
         family's shaping penalty where it has one (AntPush: the block pushed the wrong way)."""
 
+    # The final task stepped B episodes at a time, for the whole-task baselines whose policies keep
+    # their own memory (SpectRL's monitor, HIRO's subgoal) and so cannot run through task_rollouts.
+    @abstractmethod
+    def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Simulator states of B episodes from start samples."""
+
+    @abstractmethod
+    def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
+        """What a policy observes of the states after ``t`` steps."""
+
+    @abstractmethod
+    def sim_position(self, state: np.ndarray) -> np.ndarray:
+        """The states' (x, y): what regions and reach goals are made of."""
+
+    @abstractmethod
+    def sim_step(self, state: np.ndarray, actions: np.ndarray,
+                 reject_blocked: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Next states and collisions; ``reject_blocked``: a blocked move leaves the state where it was
+        and is no collision (HIRO's rooms)."""
+
+    @abstractmethod
+    def goal_space(self, position_range: float) -> np.ndarray:
+        """Bounds of a relative subgoal over the first ``len`` observation coordinates (HIRO), the
+        position's ±``position_range`` first."""
+
 
 class StartStates:
     """Sampling start states from D_q (facts §4.1): uniform over stored states, else the region's sampler."""

@@ -172,6 +172,26 @@ class RoomsProblem(Problem):
                 break
         return TaskRollouts(reached, steps, crashed, np.stack(path) if path is not None else None)
 
+    # the state is the position, which is the observation
+    def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        return starts.astype(float)
+
+    def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
+        return state
+
+    def sim_position(self, state: np.ndarray) -> np.ndarray:
+        return state
+
+    def sim_step(self, state: np.ndarray, actions: np.ndarray,
+                 reject_blocked: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        s2, blocked = self.geometry.step(state, actions)
+        if reject_blocked:
+            return np.where(blocked[:, None], state, s2), np.zeros(len(state), dtype=bool)
+        return s2, blocked
+
+    def goal_space(self, position_range: float) -> np.ndarray:
+        return np.full(2, position_range)
+
     def edge_env(self, source: int, target: int, penalty: float = 0.0) -> RoomsEdgeEnv:
         return RoomsEdgeEnv(self, source, target)
 

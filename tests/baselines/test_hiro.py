@@ -2,7 +2,6 @@
 
 import re
 import tomllib
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,7 +10,7 @@ import torch
 
 from avi_orch import open_store
 from avi_orch.baselines.flat import flat_task
-from avi_orch.baselines.hiro import Agent, FinalTask
+from avi_orch.baselines.hiro import Agent
 from avi_orch.families import FAMILIES
 from avi_orch.task import apply_overrides, load_task, parse_task
 
@@ -39,8 +38,9 @@ def test_relabelling_finds_the_subgoal_the_low_level_was_following(agent):
     whatever subgoal was stored, relabelling returns that one; segments cut short are masked. On the
     rooms the subgoal is the whole observation (2), on the ant its first 15 coordinates (of 30)."""
     rng = np.random.default_rng(0)
-    b, c, d, bound = 16, agent.cfg.subgoal_every, agent.task.goal_dim, agent.subgoal_bound
-    states = rng.uniform(2, 8, size=(b, c + 1, agent.task.obs_dim)).astype(np.float32)
+    b, c, bound = 16, agent.cfg.subgoal_every, agent.subgoal_bound
+    d = len(bound)
+    states = rng.uniform(2, 8, size=(b, c + 1, agent.problem.obs_dim)).astype(np.float32)
     states[..., :d] = rng.uniform(0, 0.75 * bound, size=(b, c + 1, d))  # displacements within the bounds
     lengths = np.full(b, c)
     lengths[:4] = 3  # the episode ended 3 steps into the segment
@@ -59,23 +59,22 @@ def test_relabelling_finds_the_subgoal_the_low_level_was_following(agent):
 
 
 def test_the_ant_subgoal_is_qpos_15_within_hiros_ranges(agent):
-    if agent.task.rooms:
+    if agent.problem.obs_dim == 2:  # the rooms
         assert (agent.lo.actor.net[0].in_features, agent.hi.actor.net[-2].out_features) == (4, 2)
         return
     np.testing.assert_array_equal(agent.subgoal_bound[:4], [10, 10, 0.5, 1])
-    assert agent.task.goal_dim == 15 and agent.subgoal_bound[-1] == 0.3
+    assert len(agent.subgoal_bound) == 15 and agent.subgoal_bound[-1] == 0.3
     assert (agent.lo.actor.net[0].in_features, agent.hi.actor.net[-2].out_features) == (30 + 15, 15)
 
 
 def test_hiro_variant_rejects_a_blocked_move_and_goes_on():
     problem = FAMILIES.get("rooms").problem(flat_task(load_task(TINY)).problem())
-    cfg = load_task(TINY).learner
     s = np.array([[0.5, 0.5], [2.0, 2.0]])
     left, right = [1.0, np.pi], [1.0, 0.0]  # one unit left of (0.5, 0.5) leaves the grid: blocked
-    moved, crashed = FinalTask(problem, replace(cfg, env_variant="hiro")).step(s, np.array([left, right]))
+    moved, crashed = problem.sim_step(s, np.array([left, right]), reject_blocked=True)
     np.testing.assert_allclose(moved, [[0.5, 0.5], [3.0, 2.0]], atol=1e-12)  # the blocked state stays
     assert not crashed.any()
-    _, crashed = FinalTask(problem, replace(cfg, env_variant="avi")).step(s, np.array([left, right]))
+    _, crashed = problem.sim_step(s, np.array([left, right]))
     np.testing.assert_array_equal(crashed, [True, False])
 
 

@@ -1,16 +1,18 @@
 """The SpectRL baseline: routes, its monitor on hand-made traces, the shaped objective, and runs."""
 
 import re
+import tomllib
 
 import numpy as np
 import pandas as pd
 import pytest
+import tomli_w
 
 from avi_orch import open_store
 from avi_orch.baselines.flat import flat_task
 from avi_orch.baselines.specs import REFERENCE_SPECS, parse_routes
 from avi_orch.baselines.spectrl import Monitor
-from avi_orch.task import load_task, parse_task
+from avi_orch.task import apply_overrides, load_task, parse_task
 
 from ..conftest import JOBS
 from ..test_resume import assert_equal_tables, killed_and_resumed, run_cli
@@ -72,7 +74,7 @@ def test_task_checks_for_spectrl():
     nine = parse_task('name = "n"\nalgorithm = "spectrl"\n[regions]\ninitial = "door(0,0)-(0,1)"\n'
                       'goal = "door(2,2)-(1,2)"\n')
     assert nine.learner.spec == REFERENCE_SPECS["nine-rooms"]  # the default, made explicit
-    no_spec = re.escape("learner.spec: no reference spec for layout 'four-rooms'; give the routes")
+    no_spec = re.escape("learner.spec: no reference spec for 'four-rooms'; give the routes")
     with pytest.raises(ValueError, match=no_spec):
         parse_task(text.replace('spec = "9,4 14,9 | 9,14 14,9"', ""))
     pairing = re.escape('learner.kind: "spectrl" goes with algorithm = "spectrl" and only with it')
@@ -81,8 +83,9 @@ def test_task_checks_for_spectrl():
                                                                                        '[learner]\nkind = "spectrl"'))
     with pytest.raises(ValueError, match=r"learner.spec: route 1: '9,x' is not a point"):
         parse_task(text.replace('spec = "9,4 14,9 | 9,14 14,9"', 'spec = "9,x"'))
-    with pytest.raises(ValueError, match="algorithm: ant tasks support a-avi, flat, hiro only"):
-        parse_task((JOBS / "ant_maze_smoke.toml").read_text().replace('algorithm = "a-avi"', 'algorithm = "spectrl"'))
+    ant = parse_task((JOBS / "ant_maze_spectrl.toml").read_text().replace('spec = "14,2 14,14 0,16"', 'spec = ""')
+                     .replace('maze = "AntMaze"', 'maze = "AntPush"'))
+    assert ant.learner.spec == REFERENCE_SPECS["AntPush"] == "-9.5,9.5 -2,9.5 0,19"  # the maze's, made explicit
 
 
 @pytest.fixture(scope="module")
@@ -176,3 +179,25 @@ def test_compiled_product_rollouts_match_the_numpy_ones(greedy):
         np.testing.assert_array_equal(getattr(a, field), getattr(c, field), err_msg=field)
     np.testing.assert_allclose(a.objective, c.objective, rtol=0, atol=1e-9)
     np.testing.assert_allclose(a.visited, c.visited, rtol=0, atol=1e-9)  # the policy's sums differ in order only
+
+
+def test_spectrl_runs_on_the_ant_through_the_pool_and_resumes(tmp_path):
+    """The reference's ant settings at tiny budgets: the policy sees the ant's 30 observations and the
+    register, the monitor the torso's position; a kill mid-training resumes to identical tables."""
+    doc = apply_overrides(tomllib.loads((JOBS / "ant_maze_spectrl.toml").read_text()),
+                          ["env.horizon=30", "learner.iterations=3", "learner.directions=4", "learner.top=2",
+                           "learner.hidden=[16, 16]", "learner.test_rollouts=2", "avi.rounds=2",
+                           "evaluation.episodes=4", "learner.spec='0.5,0.5 14,2'"])
+    path = tmp_path / "ant_spectrl.toml"
+    path.write_text(tomli_w.dumps(doc))
+    out = run_cli("run", path, "--store", tmp_path / "ref", "--name", "ref", "--workers", "1")
+    assert out.returncode == 0, out.stderr
+    store = open_store(tmp_path / "ref")
+    ev, training = store.table("evaluations", run="ref"), store.table("training", run="ref")
+    assert list(ev.iteration) == [1, 2] and ev.plan.unique().tolist() == ["start -> goal"]
+    np.testing.assert_array_equal(ev.samples, training.groupby("round").samples.max().cumsum())
+    # no collisions on the ant and the goal out of reach: each iteration's 2N = 8 rollouts run 31 steps
+    assert training.groupby("round").samples.max().tolist() == [3 * 8 * 31] * 2
+    assert np.isfinite(training[["objective_mean", "objective_max"]].to_numpy()).all()
+    killed_and_resumed(path, tmp_path / "s", "r", "--checkpoint-every", "1", train_jobs=1)
+    assert_equal_tables(tmp_path / "s", "r", tmp_path / "ref", "ref", ["evaluations", "training"])

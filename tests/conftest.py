@@ -14,6 +14,17 @@ def tiny_task_text() -> str:
     return (JOBS / "four_rooms_tiny.toml").read_text()
 
 
+def derived_task(preset: str, overrides: list[str]) -> str:
+    """A shipped task file with ``key=value`` overrides applied, as TOML text (tiny budgets for tests)."""
+    import tomllib
+
+    import tomli_w
+
+    from avi_orch.task import apply_overrides
+
+    return tomli_w.dumps(apply_overrides(tomllib.loads((JOBS / preset).read_text()), overrides))
+
+
 def free_port() -> int:
     import socket
 

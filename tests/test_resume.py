@@ -103,6 +103,14 @@ def killed_and_resumed(task, store, run, *options, train_jobs=2):
     assert out.returncode == 0, out.stderr
 
 
+def run_tables(task, store, run="ref"):
+    """Run ``task`` through the pool (one worker) into ``store``; its evaluations and training tables."""
+    out = run_cli("run", task, "--store", store, "--name", run, "--workers", "1")
+    assert out.returncode == 0, out.stderr
+    s = open_store(store)
+    return s.table("evaluations", run=run), s.table("training", run=run)
+
+
 def assert_equal_tables(got_store, got_run, want_store, want_run, names):
     """The results tables ``names`` of two runs are equal, but for the run's name and wall times."""
     for name in names:

@@ -1,21 +1,19 @@
 """The HIRO baseline: goal relabelling on a known batch, HIRO's rooms variant, and runs."""
 
 import re
-import tomllib
 
 import numpy as np
 import pytest
-import tomli_w
 import torch
 
 from avi_orch import open_store
 from avi_orch.baselines.flat import flat_task
 from avi_orch.baselines.hiro import Agent
 from avi_orch.families import FAMILIES
-from avi_orch.task import apply_overrides, load_task, parse_task
+from avi_orch.task import load_task, parse_task
 
-from ..conftest import JOBS
-from ..test_resume import assert_equal_tables, killed_and_resumed, run_cli
+from ..conftest import JOBS, derived_task
+from ..test_resume import assert_equal_tables, killed_and_resumed, run_cli, run_tables
 
 TINY = JOBS / "four_rooms_hiro_tiny.toml"
 # HIRO's ant settings at tiny budgets (the smoke of jobs/ant_maze_hiro.toml)
@@ -24,7 +22,7 @@ ANT_TINY = ["env.horizon=40", "learner.steps=150", "learner.hidden=[32, 32]", "l
 
 
 def ant_tiny_text() -> str:
-    return tomli_w.dumps(apply_overrides(tomllib.loads((JOBS / "ant_maze_hiro.toml").read_text()), ANT_TINY))
+    return derived_task("ant_maze_hiro.toml", ANT_TINY)
 
 
 @pytest.fixture(scope="module", params=["rooms", "ant"])
@@ -117,10 +115,7 @@ def test_hiro_run_resumes_after_a_kill_with_identical_tables(reference, tmp_path
 def test_hiro_runs_on_the_ant_through_the_pool_and_resumes(tmp_path):
     path = tmp_path / "ant_hiro.toml"
     path.write_text(ant_tiny_text())
-    out = run_cli("run", path, "--store", tmp_path / "ref", "--name", "ref", "--workers", "1")
-    assert out.returncode == 0, out.stderr
-    store = open_store(tmp_path / "ref")
-    ev, training = store.table("evaluations", run="ref"), store.table("training", run="ref")
+    ev, training = run_tables(path, tmp_path / "ref")
     assert list(ev.iteration) == [1, 2] and ev.plan.unique().tolist() == ["start -> goal"]
     np.testing.assert_array_equal(ev.samples, training.groupby("round").steps.max().cumsum())
     assert (training.groupby("round").steps.max() >= 150).all() and (training.length <= 41).all()

@@ -1,21 +1,19 @@
 """The SpectRL baseline: routes, its monitor on hand-made traces, the shaped objective, and runs."""
 
 import re
-import tomllib
 
 import numpy as np
 import pandas as pd
 import pytest
-import tomli_w
 
 from avi_orch import open_store
 from avi_orch.baselines.flat import flat_task
 from avi_orch.baselines.specs import REFERENCE_SPECS, parse_routes
 from avi_orch.baselines.spectrl import Monitor
-from avi_orch.task import apply_overrides, load_task, parse_task
+from avi_orch.task import load_task, parse_task
 
-from ..conftest import JOBS
-from ..test_resume import assert_equal_tables, killed_and_resumed, run_cli
+from ..conftest import JOBS, derived_task
+from ..test_resume import assert_equal_tables, killed_and_resumed, run_cli, run_tables
 
 TINY = JOBS / "four_rooms_spectrl_tiny.toml"
 TWO_ROUTES = "9,4 14,9 | 9,14 14,9"
@@ -184,16 +182,11 @@ def test_compiled_product_rollouts_match_the_numpy_ones(greedy):
 def test_spectrl_runs_on_the_ant_through_the_pool_and_resumes(tmp_path):
     """The reference's ant settings at tiny budgets: the policy sees the ant's 30 observations and the
     register, the monitor the torso's position; a kill mid-training resumes to identical tables."""
-    doc = apply_overrides(tomllib.loads((JOBS / "ant_maze_spectrl.toml").read_text()),
-                          ["env.horizon=30", "learner.iterations=3", "learner.directions=4", "learner.top=2",
-                           "learner.hidden=[16, 16]", "learner.test_rollouts=2", "avi.rounds=2",
-                           "evaluation.episodes=4", "learner.spec='0.5,0.5 14,2'"])
     path = tmp_path / "ant_spectrl.toml"
-    path.write_text(tomli_w.dumps(doc))
-    out = run_cli("run", path, "--store", tmp_path / "ref", "--name", "ref", "--workers", "1")
-    assert out.returncode == 0, out.stderr
-    store = open_store(tmp_path / "ref")
-    ev, training = store.table("evaluations", run="ref"), store.table("training", run="ref")
+    path.write_text(derived_task("ant_maze_spectrl.toml", [
+        "env.horizon=30", "learner.iterations=3", "learner.directions=4", "learner.top=2", "learner.hidden=[16, 16]",
+        "learner.test_rollouts=2", "avi.rounds=2", "evaluation.episodes=4", "learner.spec='0.5,0.5 14,2'"]))
+    ev, training = run_tables(path, tmp_path / "ref")
     assert list(ev.iteration) == [1, 2] and ev.plan.unique().tolist() == ["start -> goal"]
     np.testing.assert_array_equal(ev.samples, training.groupby("round").samples.max().cumsum())
     # no collisions on the ant and the goal out of reach: each iteration's 2N = 8 rollouts run 31 steps

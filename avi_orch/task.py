@@ -164,12 +164,11 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
             raise TaskError(f"learner.kind: \"{own}\" goes with algorithm = \"{own}\" and only with it; "
                             + ("remove learner.kind" if algorithm == own else f"choose {family.default_learner!r}"))
     learner = build(LEARNERS.get(learner_kind).config, learner_raw, "learner.")
-    if learner_kind == "hiro" and kind != "rooms" and learner.env_variant != "avi":
+    if learner_kind == "hiro" and not family.blocked_moves and learner.env_variant != "avi":
         raise TaskError(f"learner.env_variant: {kind} tasks have no blocked moves; \"hiro\" is HIRO's rooms, "
                         "write env_variant = \"avi\" or remove it")
     if learner_kind == "spectrl":  # the reference's spec of a built-in layout, made explicit (job identity)
-        built_in = getattr(section.env, "maze", None) or getattr(getattr(section.env, "layout", None), "name", None)
-        learner = replace(learner, spec=spec_of(learner.spec, built_in))
+        learner = replace(learner, spec=spec_of(learner.spec, section.built_in))
     return Task(name=name, seed=seed, algorithm=algorithm, family=kind, env=section.env, regions=regions,
                 edges=edges, horizon=section.horizon, option_horizon=section.option_horizon, gamma=section.gamma,
                 learner_kind=learner_kind, learner=learner,

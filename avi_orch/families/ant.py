@@ -169,6 +169,7 @@ class AntFamily(Family):
     name = "ant"
     default_learner = "td3"
     algorithms = ("a-avi", "flat", "spectrl", "hiro")  # R-AVI's bound estimation is validated for the rooms only
+    blocked_moves = False
     map_module = "avi_orch.families.ant_map"
 
     def parse(self, raw: dict[str, Any]) -> EnvSection:
@@ -188,7 +189,7 @@ class AntFamily(Family):
         else:
             raise ConfigError(f"edges.kind: unknown kind {shown(kind)} for an ant maze; "
                               "choose \"maze\" or \"explicit\"")
-        return EnvSection(env, regions, edges, env.horizon, env.option_horizon, float(env.gamma))
+        return EnvSection(env, regions, edges, env.horizon, env.option_horizon, float(env.gamma), env.maze)
 
     def problem_spec(self, task: Task) -> dict[str, Any]:
         return {"env": "ant", "maze": task.env.maze, "regions": task.regions.to_list(), "initial": task.initial,

@@ -223,6 +223,7 @@ class EnvSection:
     horizon: int
     option_horizon: int
     gamma: float
+    built_in: str | None = None  # the built-in layout's or maze's name (SpectRL's reference specs are keyed by it)
 
 
 class Family(ABC):
@@ -231,6 +232,7 @@ class Family(ABC):
     name: ClassVar[str]
     default_learner: ClassVar[str]
     algorithms: ClassVar[tuple[str, ...]] = ("a-avi", "r-avi", "flat")
+    blocked_moves: ClassVar[bool] = True  # a move can be blocked (HIRO's rooms variant rejects it instead)
     map_module: ClassVar[str]  # module with ``draw_background(ax, env)`` for ``avi-orch show`` (matplotlib)
 
     @abstractmethod

@@ -244,7 +244,7 @@ class RoomsFamily(Family):
         except RegionError as exc:
             raise ConfigError(f"edges: {exc}") from None
         return EnvSection(RoomsEnvironment(layout, numbers.engine), regions, edges, numbers.horizon,
-                          numbers.option_horizon, float(numbers.gamma))
+                          numbers.option_horizon, float(numbers.gamma), getattr(layout, "name", None))
 
     def problem_spec(self, task: Task) -> dict[str, Any]:
         env: RoomsEnvironment = task.env

@@ -67,8 +67,12 @@ def ant_xml_path() -> str:
 def build_spec(maze: MazeSpec) -> mujoco.MjSpec:
     spec = mujoco.MjSpec.from_file(ant_xml_path())
     spec.option.timestep = TIMESTEP
-    spec.default.geom.solref = [0.02, 1.0]
-    spec.default.geom.solimp = [0.995, 0.995, 0.01, 0.5, 2.0] if maze.block else [0.8, 0.8, 0.01, 0.5, 2.0]
+    # The reference sets these in the default class, so they hold for the ant's geoms and the floor too;
+    # an MjSpec default changed after parsing reaches only the geoms added below, so set both.
+    solref, solimp = [0.02, 1.0], [0.995, 0.995, 0.01, 0.5, 2.0] if maze.block else [0.8, 0.8, 0.01, 0.5, 2.0]
+    spec.default.geom.solref, spec.default.geom.solimp = solref, solimp
+    for geom in spec.geoms:
+        geom.solref, geom.solimp = solref, solimp
     for act in spec.actuators:
         act.gear[0] = 1.0
         act.ctrlrange = [-30.0, 30.0]
@@ -96,8 +100,10 @@ def build_spec(maze: MazeSpec) -> mujoco.MjSpec:
             axes = [(1, 0, 0), (0, 1, 0)] if maze.block == "push" else [(0, 1, 0), (0, 0, 1)]
             ranges = [None, None] if maze.block == "push" else [(-SCALING, SCALING), (-WALL_HEIGHT, 0.0)]
             for k, (axis, rng) in enumerate(zip(axes, ranges, strict=True)):
+                # the reference's limit margin: a block pushed to its limit stays clear of the far
+                # platform's contact margin, and falls, instead of hanging on it by friction
                 joint = body.add_joint(name=f"block_slide_{k}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=list(axis),
-                                       damping=0.0, armature=0.0)
+                                       damping=0.0, armature=0.0, margin=0.01)
                 joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE if rng else mujoco.mjtLimited.mjLIMITED_FALSE
                 if rng:
                     joint.range = list(rng)
@@ -299,14 +305,18 @@ GOALS = {
 
 # ----------------------------------------------------------------------------- regions (facts §6.2-6.4)
 # Each region: torso-xy box, the half-extent of its default start sampler around the centre, and the
-# block displacement of its default start sample (a fixed value or a (low, high) range per joint).
+# block displacement of its default start sample.
 @dataclass(frozen=True)
 class AntRegion:
     name: str
     low: tuple[float, float]
     high: tuple[float, float]
     half: tuple[float, float]
-    block: tuple[Any, Any] = (0.0, 0.0)
+    block: tuple[float, float] = (0.0, 0.0)
+    # Q18: the block's first displacement adds U(the ant's own offset on this axis, its half-extent
+    # there), as the reference draws it: the block never starts behind the ant, so the ant never
+    # starts inside it
+    block_follows: int | None = None
 
     @property
     def centre(self) -> np.ndarray:
@@ -324,15 +334,13 @@ ANT_REGIONS: dict[str, list[AntRegion]] = {
         AntRegion("start", (-0.5, -0.5), (0.5, 0.5), (0.1, 0.1)),
         AntRegion("bottom-left", (-10, -0.5), (-9, 0.5), (0.5, 0.5)),
         AntRegion("top-left", (-10, 9), (-9, 10), (0.5, 0.5)),
-        # Q18 fix: the block's x displacement is drawn on its own from [1.9, 2.1], not from an
-        # interval that starts at the ant's own random offset
-        AntRegion("gap", (-2.1, 9), (-1.9, 10), (0.1, 0.5), ((1.9, 2.1), 0.0)),
+        AntRegion("gap", (-2.1, 9), (-1.9, 10), (0.1, 0.5), (2.0, 0.0), block_follows=0),  # x in [1.9, 2.1]
         AntRegion("goal", (-0.5, 18.5), (0.5, 19.5), (0.5, 0.5), (2.1, 0.0)),
     ],
     "AntFall": [
         AntRegion("start", (-0.5, -0.5), (0.5, 0.5), (0.1, 0.1)),
         AntRegion("r1", (7.5, 2), (8.5, 3), (0.5, 0.5)),
-        AntRegion("r2", (7.5, 10.5), (8.5, 11.5), (0.5, 0.5), ((7.0, 8.0), 0.0)),  # Q18 fix, as for AntPush
+        AntRegion("r2", (7.5, 10.5), (8.5, 11.5), (0.5, 0.5), (7.5, 0.0), block_follows=1),  # y in [7, 8]
         AntRegion("r3", (7.5, 22.5), (8.5, 23.5), (0.5, 0.5), (8.0, 0.0)),
         AntRegion("goal", (-0.5, 26.5), (0.5, 27.5), (0.5, 0.5), (8.0, 0.0)),
     ],
@@ -356,8 +364,11 @@ def ant_regions(maze: str):
 def sample_start(maze: str, region: int, rng: np.random.Generator) -> np.ndarray:
     """A default start sample: [x, y] (AntMaze) or [x, y, block_1, block_2] (AntPush, AntFall)."""
     r = ANT_REGIONS[maze][region]
-    xy = r.centre + rng.uniform(-np.array(r.half), np.array(r.half))
+    offset = rng.uniform(-np.array(r.half), np.array(r.half))
+    xy = r.centre + offset
     if not MAZES[maze].block:
         return xy
-    block = [rng.uniform(*b) if isinstance(b, tuple) else float(b) for b in r.block]
+    block = np.array(r.block, dtype=float)
+    if r.block_follows is not None:
+        block[0] += rng.uniform(offset[r.block_follows], r.half[r.block_follows])
     return np.concatenate([xy, block])

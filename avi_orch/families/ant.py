@@ -51,7 +51,7 @@ class AntProblem(Problem):
         self.obs_dim = self.state_dim = self.batch.obs_dim
 
     def initial_starts(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:
-        """The region's own sampler (facts §6.2-6.4, Q18 fixed); it has no ``start_sampling`` modes."""
+        """The region's own sampler (facts §6.2-6.4, Q18); it has no ``start_sampling`` modes."""
         return np.stack([sample_start(self.maze, region, rng) for _ in range(n)])
 
     def option_rollouts(self, source: int, target: int, actor: Actor, starts: np.ndarray,

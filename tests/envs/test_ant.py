@@ -74,22 +74,58 @@ def test_region_map_on_known_positions():
     assert maze.locate(np.array([[14.0, 2.0], [14.0, 14.0], [0.0, 16.0], [8.0, 0.0]])).tolist() == [1, 2, 3, -1]
 
 
-def test_start_samplers_and_the_q18_fix():
+def test_start_samplers_follow_the_reference_q18():
     from avi_orch.envs.ant import ANT_REGIONS, sample_start
 
     rng = np.random.default_rng(0)
-    starts = np.array([sample_start("AntPush", 3, rng) for _ in range(400)])
-    gap = ANT_REGIONS["AntPush"][3]
-    assert np.all(np.abs(starts[:, :2] - gap.centre) <= np.array(gap.half) + 1e-12)
-    assert starts[:, 2].min() >= 1.9 and starts[:, 2].max() <= 2.1 and np.all(starts[:, 3] == 0)
-    # Q18: the block offset no longer depends on the ant's own offset
-    assert abs(np.corrcoef(starts[:, 0], starts[:, 2])[0, 1]) < 0.15
+    for maze, region, axis, (low, high) in (("AntPush", 3, 0, (1.9, 2.1)), ("AntFall", 2, 1, (7.0, 8.0))):
+        starts = np.array([sample_start(maze, region, rng) for _ in range(400)])
+        r = ANT_REGIONS[maze][region]
+        assert np.all(np.abs(starts[:, :2] - r.centre) <= np.array(r.half) + 1e-12)
+        assert starts[:, 2].min() >= low and starts[:, 2].max() <= high and np.all(starts[:, 3] == 0)
+        # the block's offset never lies behind the ant's own offset: the ant never starts inside it
+        assert np.all(starts[:, 2] - r.block[0] >= starts[:, axis] - r.centre[axis])
     env = AntMazeEnv("AntPush")
     env.reset(seed=0, options={"xy": starts[0]})
     np.testing.assert_allclose(env.data.qpos[[0, 1, 15, 16]], starts[0])
     fall = AntMazeEnv("AntFall")
     obs, _ = fall.reset(seed=0, options={"xy": sample_start("AntFall", 1, rng)})
     assert obs[2] > 4.0  # the torso starts on the platforms (the reference set no height, Q18)
+
+
+def test_fall_r2_starts_leave_the_ant_outside_the_block():
+    from avi_orch.envs.ant import AntBatch, sample_start
+
+    batch, rng = AntBatch("AntFall"), np.random.default_rng(0)
+    state = batch.reset(np.array([sample_start("AntFall", 2, rng) for _ in range(100)]), rng)
+    torso_z = state[:, 3].copy()
+    for _ in range(20):
+        state = batch.step(state, np.zeros((100, 8)))
+    assert state[:, 17].max() < 0.05  # no start lifts the block above its rest (an ant inside it would)
+    assert np.abs(state[:, 3] - torso_z).max() < 0.3  # nor throws the ant
+
+
+@pytest.mark.parametrize("maze, solimp", [("AntMaze", 0.8), ("AntPush", 0.995), ("AntFall", 0.995)])
+def test_contact_parameters_hold_for_every_geom(maze, solimp):
+    # the reference sets them in the default class: the ant's legs and the floor have them too
+    model = AntMazeEnv(maze).model
+    np.testing.assert_allclose(model.geom_solimp[:, :3], np.tile([solimp, solimp, 0.01], (model.ngeom, 1)))
+    np.testing.assert_allclose(model.geom_solref, np.tile([0.02, 1.0], (model.ngeom, 1)))
+
+
+def test_fall_block_pushed_to_its_limit_falls_beside_the_ant():
+    # an ant at r2 holds the block at its limit: with the reference's joint margin and contact
+    # parameters it falls onto the chasm floor instead of hanging on the far platform by friction
+    from avi_orch.envs.ant import AntBatch, sample_start
+
+    batch, rng = AntBatch("AntFall"), np.random.default_rng(1)
+    state = batch.reset(np.array([sample_start("AntFall", 2, rng) for _ in range(48)]), rng)
+    for _ in range(30):
+        state = batch.step(state, np.zeros((48, 8)))
+    state[:, 16] = 8.0
+    for _ in range(30):
+        state = batch.step(state, np.zeros((48, 8)))
+    np.testing.assert_allclose(state[:, 17], -4.0, atol=0.1)
 
 
 def test_gym_registration_and_the_fall_structure():
@@ -116,7 +152,7 @@ def test_fall_block_in_the_chasm_can_be_crossed():
     mujoco.mj_forward(env.model, env.data)
     for _ in range(30):
         env.step(np.zeros(8))
-    assert env.data.xpos[env.model.body("block").id][1] == pytest.approx(16.0)  # it fills the chasm cell
+    assert env.data.xpos[env.model.body("block").id][1] == pytest.approx(16.0, abs=0.05)  # fills the chasm cell
     # launch the ant north from the platform south of the chasm: it slides across on the block
     env.data.qpos[:3] = [8.0, 11.0, 4.75]
     env.data.qvel[:] = 0.0

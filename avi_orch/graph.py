@@ -78,23 +78,38 @@ class AAVI:
                 self._identities[inputs[kind]] = companion_identity(self._identity_of(previous), kind)
         return inputs
 
-    def _estimate_and_plan(self, policies: list[str], distribution: str | None, i: int) -> tuple[JobSpec, int]:
-        """Stages 2-3 of a round: A-AVI's expected ADP and value iteration, or R-AVI's bounds and robust plan."""
+    def _estimate(self, policies: list[str], distribution: str | None, i: int) -> JobSpec:
+        """Stage 2 of a round: A-AVI's expected ADP, or R-AVI's bounds."""
         avi, ravi = self.task.avi, self.task.ravi
         if self.task.algorithm == "r-avi":
-            est_cfg = {"method": "bounds", "bound_states": ravi.bound_states, "bound_rollouts": ravi.bound_rollouts,
-                       "round": i, "start_sampling": avi.start_sampling}
-            plan_cfg = {"method": "robust", "vi_sweeps": ravi.vi_sweeps, "vi_tolerance": ravi.vi_tolerance,
-                        "v_min": ravi.v_min, "round": i}
+            cfg = {"method": "bounds", "bound_states": ravi.bound_states, "bound_rollouts": ravi.bound_rollouts,
+                   "round": i, "start_sampling": avi.start_sampling}
         else:
-            est_cfg = {"estimate_rollouts": avi.estimate_rollouts, "round": i, "start_sampling": avi.start_sampling}
+            cfg = {"estimate_rollouts": avi.estimate_rollouts, "round": i, "start_sampling": avi.start_sampling}
             if avi.shared_estimate_rollouts:  # only then: the faithful setting keeps its identities
-                est_cfg["shared_rollouts"] = True
-            plan_cfg = {"vi_sweeps": avi.vi_sweeps, "vi_tolerance": avi.vi_tolerance, "v_min": avi.v_min,
-                        "round": i}
-        est = self._spec("estimate", est_cfg, {"policies": policies, "distribution": distribution}, "", i)
+                cfg["shared_rollouts"] = True
+        return self._spec("estimate", cfg, {"policies": policies, "distribution": distribution}, "", i)
+
+    def _plan(self, estimate: JobSpec) -> JobSpec:
+        """Stage 3: value iteration on the ADP, or R-AVI's robust plan on the bounds."""
+        avi, ravi, i = self.task.avi, self.task.ravi, estimate.round
+        if self.task.algorithm == "r-avi":
+            cfg = {"method": "robust", "vi_sweeps": ravi.vi_sweeps, "vi_tolerance": ravi.vi_tolerance,
+                   "v_min": ravi.v_min, "round": i}
+        else:
+            cfg = {"vi_sweeps": avi.vi_sweeps, "vi_tolerance": avi.vi_tolerance, "v_min": avi.v_min, "round": i}
+        return self._spec("plan", cfg, {"adp": estimate.key}, "", i)
+
+    def _collect(self, plan: JobSpec, policies: list[str], distribution: str | None) -> JobSpec:
+        """Stage 4: walk the plan and add the arrivals to D."""
+        return self._spec("collect", {"collect_rollouts": self.task.avi.collect_rollouts, "round": plan.round},
+                          {"plan": plan.key, "policies": policies, "distribution": distribution}, "", plan.round)
+
+    def _estimate_and_plan(self, policies: list[str], distribution: str | None, i: int) -> tuple[JobSpec, int]:
+        """Stages 2-3 of a round, one after the other."""
+        est = self._estimate(policies, distribution, i)
         samples = self._samples(self.scheduler.run_batch([est]))
-        plan = self._spec("plan", plan_cfg, {"adp": est.key}, "", i)
+        plan = self._plan(est)
         self.scheduler.run_batch([plan])
         return plan, samples
 
@@ -123,6 +138,8 @@ class AAVI:
         instead of alone while a core idles. Train jobs start longest first (by the env steps each edge
         took last round), which shortens the wait for a batch's last job."""
         task, avi = self.task, self.task.avi
+        if avi.pipelined:
+            return self._run_pipelined(policies, distribution)
         current: list[str | None] = list(policies) if policies else [None] * len(self.options)
         samples = 0
         learner = task.learner_config()
@@ -161,14 +178,95 @@ class AAVI:
             if budgets.on:
                 budgets.next_round(metas, self._plan_options(plan.key), self._estimated_success(plan))
             if avi.alternation:
-                col = self._spec("collect", {"collect_rollouts": avi.collect_rollouts, "round": i},
-                                 {"plan": plan.key, "policies": trained, "distribution": distribution}, "", i)
+                col = self._collect(plan, trained, distribution)
                 samples += self._samples(self.scheduler.run_batch([col]))
                 distribution = col.key
             evaluation = self._evaluation(plan, trained, samples, i)
         if evaluation is not None:
             self.scheduler.run_batch([evaluation])
             self._report(evaluation, avi.rounds)
+        return table(self.store, "evaluations", run=self.scheduler.run)
+
+    def _run_pipelined(self, policies: list[str] | None, distribution: str | None) -> pd.DataFrame:
+        """``avi.pipelined``: all rounds as one job graph, without a barrier between rounds.
+
+        An edge's round i+1 starts as soon as its round i is trained, from the distribution D that
+        round i-1's collect made (``run`` trains it from round i's). So round i's estimate, plan,
+        collect and evaluation run beside round i+1's training, and no core waits for them; the
+        scheduler runs the oldest round's jobs first. Round i estimates from the D it trained from, and
+        its collect extends round i-1's D, so D still gathers every plan walk. Every job is decided from
+        stored outputs alone, so a resumed run makes the same jobs."""
+        avi, rounds, n = self.task.avi, self.task.avi.rounds, len(self.options)
+        budgets = Budgets(avi, self.task.learner_config(), self.learner.budget, n)  # off: the task says so
+        chunk_of: dict[str, tuple[int, int]] = {}
+        made_by = {1: distribution, 2: distribution}  # round -> the D it trains from (round i's collect: i + 2)
+        trained: dict[int, list[str]] = {i: [""] * n for i in range(1, rounds + 1)}
+        waiting: dict[int, list[tuple[int, str]]] = {}  # round -> (option, previous) waiting for that round's D
+        plans: dict[int, JobSpec] = {}
+        collected: set[int] = set()
+        closed: set[int] = set()
+        samples = dict.fromkeys(range(1, rounds + 1), 0)
+        evaluated = 0
+
+        def d_of(i: int) -> str | None:
+            return made_by[i] if avi.alternation else distribution
+
+        def known(i: int) -> bool:
+            return not avi.alternation or i in made_by
+
+        def train(o: int, i: int, chunk: int, previous: str | None) -> JobSpec:
+            return self._train_job(o, chunk, previous, round_=i, distribution=d_of(i), budgets=budgets,
+                                   chunk_of=chunk_of)
+
+        def collect(i: int) -> list[JobSpec]:
+            """Round i's collect, once its plan and round i-1's D are in."""
+            if not avi.alternation or i not in plans or not known(i + 1) or i in collected:
+                return []
+            collected.add(i)
+            return [self._collect(plans[i], trained[i], d_of(i + 1))]
+
+        def follow(outcome: Any) -> list[JobSpec]:
+            nonlocal evaluated
+            spec, made = outcome.spec, []
+            i = spec.round
+            if STAGES[spec.kind].counts_samples:
+                samples[i] += int(outcome.meta["samples"])
+            if spec.kind == "train":
+                o, chunk = chunk_of[spec.key]
+                if chunk < avi.train_chunks and not outcome.meta.get("stopped_early"):
+                    return [train(o, i, chunk + 1, spec.key)]
+                trained[i][o] = spec.key
+                if avi.train_chunks > 1:  # the round's option under the edge's own name, as in ``run``
+                    q, _, t = self.options[o]
+                    self.store.add_ref(self.scheduler.run, spec.key, "train", option_name(self.names, q, t), i,
+                                       self.scheduler.wall())
+                if i < rounds and known(i + 1):
+                    made.append(train(o, i + 1, 1, spec.key))
+                elif i < rounds:
+                    waiting.setdefault(i + 1, []).append((o, spec.key))
+                if all(trained[i]):
+                    made.append(self._estimate(trained[i], d_of(i), i))
+            elif spec.kind == "estimate":
+                made.append(self._plan(spec))
+            elif spec.kind == "plan":
+                plans[i] = spec
+                made += collect(i)
+            elif spec.kind == "collect":
+                made_by[i + 2] = spec.key
+                made += [train(o, i + 2, 1, previous) for o, previous in waiting.pop(i + 2, [])]
+                made += collect(i + 1)
+            elif spec.kind == "evaluate":
+                self._report(spec, rounds)
+            if spec.kind == ("collect" if avi.alternation else "plan"):
+                closed.add(i)  # the round's last counted job: its evaluation's sample count is known
+            while evaluated + 1 in closed:  # evaluations in round order (collects run in round order too)
+                evaluated += 1
+                made.append(self._evaluation(plans[evaluated], trained[evaluated],
+                                             sum(samples[r] for r in range(1, evaluated + 1)), evaluated))
+            return made
+
+        current = list(policies) if policies else [None] * n
+        self.scheduler.run_batch([train(o, 1, 1, current[o]) for o in range(n)], follow)
         return table(self.store, "evaluations", run=self.scheduler.run)
 
     def _train_job(self, o: int, chunk: int, previous: str | None, round_: int, distribution: str | None,

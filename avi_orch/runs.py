@@ -165,7 +165,8 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
             echo(f"Dask dashboard: {link}")
         scheduler = Scheduler(store, run, factory, clock_offset=offset, on_event=progress_printer(echo, req.tty),
                               job_timeout=req.job_timeout, checkpoint_every=req.checkpoint_every,
-                              checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts)
+                              checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts,
+                              slots=None if req.dask else n_workers + 1 if n_workers else 1)
         graph = job_graph(task, store, scheduler, echo)
 
         def disk_full(detail: str) -> DiskFull:

@@ -393,6 +393,9 @@ class Outcome:
     meta: dict[str, Any]
 
 
+Follow = Callable[[Outcome], "JobSpec | Sequence[JobSpec] | None"]  # the jobs an outcome makes ready
+
+
 class Scheduler:
     """Runs batches of independent jobs for one run and records everything in the store.
 
@@ -403,7 +406,7 @@ class Scheduler:
     def __init__(self, store: Store, run: str, executor_factory: Callable[[], Executor], max_attempts: int = 3,
                  clock_offset: float = 0.0, on_event: Callable[[str, Outcome, int, int], None] | None = None,
                  job_timeout: float | None = None, checkpoint_every: int = 50, owns_executor: bool = True,
-                 checkpoint_steps: int = 10_000) -> None:
+                 checkpoint_steps: int = 10_000, slots: int | None = None) -> None:
         self.store, self.run = store, run
         self.executor_factory = executor_factory
         self.executor: Executor | None = None
@@ -416,6 +419,10 @@ class Scheduler:
         self._progress: dict[str, str] = {}  # key -> last progress record seen
         self.state_file = store.run_dir(run) / "running.json"
         self.owns_executor = owns_executor  # False when runs of a sweep share one pool
+        # jobs handed to the executor at once (None: all that are ready). A local pool gets one more than
+        # its workers: none waits for the coordinator, and a job that becomes ready (a round's estimate)
+        # overtakes the queued jobs of a later round instead of waiting behind them.
+        self.slots = slots
 
     def wall(self) -> float:
         return time.time() - self.t0
@@ -490,19 +497,21 @@ class Scheduler:
             tmp.unlink(missing_ok=True)
             raise
 
-    def run_batch(self, specs: Sequence[JobSpec],
-                  follow: Callable[[Outcome], JobSpec | None] | None = None) -> list[Outcome]:
+    def run_batch(self, specs: Sequence[JobSpec], follow: Follow | None = None) -> list[Outcome]:
         """Run independent jobs; returns their outcomes in input order (cached ones included).
 
-        ``follow(outcome)`` may name a job that needs that outcome (the next chunk of an edge's
-        training): it is submitted as soon as the outcome is in, so it runs while the batch's other
-        jobs do, and its outcome is returned after the inputs', in the order the jobs were made."""
+        ``follow(outcome)`` may name jobs that need that outcome (the next chunk of an edge's
+        training; with ``avi.pipelined`` the rest of the run): they are submitted as soon as the
+        outcome is in, so they run while the batch's other jobs do, and their outcomes are returned
+        after the inputs', in the order the jobs were made."""
         outcomes: dict[str, Outcome] = {}
         order, pending = list(specs), []  # order: the inputs, then the followers as they are made
 
         def take(spec: JobSpec) -> None:
             """A cached job's outcome (and its followers'), or the job queued to run."""
-            while spec is not None:
+            queue = [spec]
+            while queue:
+                spec = queue.pop(0)
                 meta = self._cached(spec)
                 if meta is None:
                     for ref in _input_refs(spec):
@@ -512,18 +521,24 @@ class Scheduler:
                                              "(--name) to train from scratch")
                     spec.checkpoint_every, spec.checkpoint_steps = self.checkpoint_every, self.checkpoint_steps
                     pending.append(spec)
-                    return
+                    continue
                 outcomes[spec.key] = Outcome(spec, True, meta)
                 self._event("cached", outcomes[spec.key], len(outcomes), len(order))
-                spec = self._followed(follow, outcomes[spec.key], order)
+                queue.extend(self._followed(follow, outcomes[spec.key], order))
+
+        futures: dict[Future, JobSpec] = {}
+        started: dict[str, float] = {}
+
+        def fill() -> None:
+            """Submit queued jobs while a slot is free: the oldest round first, then in the order made."""
+            while pending and (self.slots is None or len(futures) < self.slots):
+                first = min(range(len(pending)), key=lambda k: pending[k].round)
+                self._submit(pending.pop(first), futures)
 
         for spec in specs:
             take(spec)
-        futures: dict[Future, JobSpec] = {}
-        started: dict[str, float] = {}
         try:
-            while pending:
-                self._submit(pending.pop(0), futures)
+            fill()
             while futures:
                 self._write_state(futures, started)
                 done, _ = wait(futures, timeout=1.0, return_when=FIRST_COMPLETED)
@@ -559,11 +574,9 @@ class Scheduler:
                     self._commit(spec, result)
                     outcomes[spec.key] = Outcome(spec, False, result.meta)
                     self._event("done", outcomes[spec.key], len(outcomes), len(order))
-                    nxt = self._followed(follow, outcomes[spec.key], order)
-                    if nxt is not None:
+                    for nxt in self._followed(follow, outcomes[spec.key], order):
                         take(nxt)
-                        while pending:
-                            self._submit(pending.pop(0), futures)
+                fill()
         except KeyboardInterrupt:
             terminate_workers(self.executor)
             for fut, spec in futures.items():
@@ -576,11 +589,10 @@ class Scheduler:
         return [outcomes[s.key] for s in order]
 
     @staticmethod
-    def _followed(follow: Callable[[Outcome], JobSpec | None] | None, outcome: Outcome,
-                  order: list[JobSpec]) -> JobSpec | None:
-        nxt = follow(outcome) if follow is not None else None
-        if nxt is not None:
-            order.append(nxt)
+    def _followed(follow: Follow | None, outcome: Outcome, order: list[JobSpec]) -> list[JobSpec]:
+        made = follow(outcome) if follow is not None else None
+        nxt = [] if made is None else [made] if isinstance(made, JobSpec) else list(made)
+        order.extend(nxt)
         return nxt
 
     def _poll_progress(self, running: Iterable[JobSpec], done: int, total: int) -> None:

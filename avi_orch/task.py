@@ -56,6 +56,11 @@ class AVIConfig:
                                    "its share of the budget, so that a worker freed by one edge takes up the next "
                                    "piece of another (more edges than workers keep every core busy); 1: one job "
                                    "(the paper).", gt=0, le=1000)
+    pipelined: bool = setting(False, "Run the rounds as one job graph without a barrier: an edge's round i+1 "
+                                     "starts once its round i is trained, from the D that round i-1's collect "
+                                     "made, so the estimate, plan, collect and evaluation of round i run beside "
+                                     "round i+1's training; false: every round waits for the previous one's "
+                                     "collect (the paper).")
     vi_sweeps: int = setting(500, "Value-iteration sweeps.", gt=0)
     vi_tolerance: float = setting(0.0, "Stop value iteration when the sup-norm change is below this "
                                        "(0: always `vi_sweeps`, as the code).", ge=0)
@@ -169,10 +174,15 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
                         "write env_variant = \"avi\" or remove it")
     if learner_kind == "spectrl":  # the reference's spec of a built-in layout, made explicit (job identity)
         learner = replace(learner, spec=spec_of(learner.spec, section.built_in))
+    avi = build(AVIConfig, raw.get("avi", {}), "avi.")
+    if avi.pipelined and avi.stop_success > 0:
+        raise TaskError("avi.pipelined: adaptive budgets (avi.stop_success) grant a round's budgets from the round "
+                        "before's plan, which a pipelined round does not wait for; set avi.stop_success = 0 or "
+                        "avi.pipelined = false")
     return Task(name=name, seed=seed, algorithm=algorithm, family=kind, env=section.env, regions=regions,
                 edges=edges, horizon=section.horizon, option_horizon=section.option_horizon, gamma=section.gamma,
                 learner_kind=learner_kind, learner=learner,
-                avi=build(AVIConfig, raw.get("avi", {}), "avi."), ravi=build(RAVIConfig, raw.get("ravi", {}), "ravi."),
+                avi=avi, ravi=build(RAVIConfig, raw.get("ravi", {}), "ravi."),
                 evaluation=build(EvalConfig, raw.get("evaluation", {}), "evaluation."), document=raw,
                 source_text=tomli_w.dumps(raw) if text is None else text)
 

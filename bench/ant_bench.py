@@ -177,7 +177,7 @@ def train(rounds: int, steps: int | None, store_root: str, workers: int, setting
             task = task_from_dict(document, str(task_file))
             offset = prepare_run(store, task, run, force=True)
             scheduler = Scheduler(store, run, lambda: process_pool(workers), clock_offset=offset,
-                                  on_event=progress_printer(print, False))
+                                  on_event=progress_printer(print, False), slots=workers + 1)
             try:
                 job_graph(task, store, scheduler, print).run()  # A-AVI, or the flat baseline (ant_maze_flat)
             finally:

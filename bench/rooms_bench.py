@@ -8,7 +8,8 @@ throughput and the ARS throughput (env steps/s) on one core.
     python bench/rooms_bench.py [--store artifacts/bench] [--task jobs/nine_rooms.toml] [--engines compiled,numpy]
 
 With several engines the task runs once per engine (``[env] engine`` set in a copy of the task file),
-one after the other, in the same store.
+one after the other, in the same store; and by default twice for each, with the rounds' barrier (the
+paper's) and with ``avi.pipelined = true`` (``--graph``).
 """
 
 from __future__ import annotations
@@ -73,8 +74,9 @@ def ars_throughput(engine: str, seconds: float = 4.0) -> tuple[float, float]:
     return samples / dt, iterations / dt
 
 
-def task_with_engine(task: str, engine: str, folder: Path, rounds: int | None = None) -> str:
-    """A copy of the task file with ``[env] engine`` (and ``[avi] rounds``) set."""
+def task_with_engine(task: str, engine: str, folder: Path, rounds: int | None = None,
+                     pipelined: bool | None = None) -> str:
+    """A copy of the task file with ``[env] engine`` (and ``[avi] rounds``, ``pipelined``) set."""
     import tomllib
 
     import tomli_w
@@ -83,8 +85,10 @@ def task_with_engine(task: str, engine: str, folder: Path, rounds: int | None = 
     data.setdefault("env", {})["engine"] = engine
     if rounds is not None:
         data.setdefault("avi", {})["rounds"] = rounds
+    if pipelined is not None:
+        data.setdefault("avi", {})["pipelined"] = pipelined
     folder.mkdir(parents=True, exist_ok=True)
-    out = folder / f"{Path(task).stem}-{engine}.toml"
+    out = folder / f"{Path(task).stem}-{engine}{'-pipelined' if pipelined else ''}.toml"
     out.write_text(tomli_w.dumps(data))
     return str(out)
 
@@ -133,15 +137,21 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=None, help="override the task's avi.rounds")
     ap.add_argument("--engines", default="compiled",
                     help="comma-separated env.engine values to run the task with (e.g. compiled,numpy)")
+    ap.add_argument("--graph", choices=("barrier", "pipelined", "both"), default="both",
+                    help="the rounds with a barrier (the paper's, the task file's default), with "
+                         "avi.pipelined = true, or both, one after the other")
     ap.add_argument("--skip-run", action="store_true", help="only measure throughput")
     ap.add_argument("--skip-throughput", action="store_true", help="only run the task")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
     engines = [e.strip() for e in args.engines.split(",") if e.strip()]
+    graphs = {"barrier": [False], "pipelined": [True], "both": [False, True]}[args.graph]
     if not args.skip_run:
         for engine in engines:
-            run_task(args, task_with_engine(args.task, engine, Path(args.store) / "tasks", args.rounds), engine)
+            for pipelined in graphs:
+                task = task_with_engine(args.task, engine, Path(args.store) / "tasks", args.rounds, pipelined)
+                run_task(args, task, engine + ("-pipelined" if pipelined else ""))
     if args.skip_throughput:
         return
     for b in (1, 60, 4096):

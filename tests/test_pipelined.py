@@ -1,0 +1,92 @@
+"""``avi.pipelined``: the rounds as one job graph, an edge's next round beside this round's estimate."""
+
+import json
+
+import numpy as np
+import pytest
+
+from avi_orch import open_store
+from avi_orch.task import TaskError, parse_task
+
+from .conftest import JOBS
+from .test_resume import assert_equal_tables, killed_and_resumed, run_cli
+
+PIPELINED = (JOBS / "four_rooms_tiny.toml").read_text().replace("rounds = 3", "rounds = 4\npipelined = true")
+
+
+def parents_of(store) -> dict[str, list[str]]:
+    return {k: json.loads(p) for k, p in store.db.execute("SELECT key, parents FROM artifacts").fetchall()}
+
+
+@pytest.fixture(scope="module")
+def pipelined(tmp_path_factory):
+    path = tmp_path_factory.mktemp("pipelined")
+    task = path / "pipelined.toml"
+    task.write_text(PIPELINED)
+    out = run_cli("run", task, "--store", path / "store", "--name", "p")
+    assert out.returncode == 0, out.stderr
+    return task, open_store(path / "store")
+
+
+def test_each_round_trains_from_the_distribution_of_two_rounds_before(pipelined):
+    _, store = pipelined
+    jobs = store.table("jobs", run="p").query("status == 'done'")
+    key = {(k, r): g.key.tolist() for (k, r), g in jobs.groupby(["kind", "round"])}
+    parents = parents_of(store)
+    collect = {r: key[("collect", r)][0] for r in range(1, 5)}
+    for r in range(1, 5):
+        train = key[("train", r)]
+        assert len(train) == 3
+        want = {collect[r - 2]} if r >= 3 else set()  # rounds 1 and 2 start from the regions' samplers
+        for k in train:
+            assert set(parents[k]) & set(collect.values()) == want
+        estimate = key[("estimate", r)][0]
+        assert set(parents[estimate]) == set(train) | want  # estimated from the D the round trained from
+        # the collect extends round r-1's D (D gathers every plan walk) and walks this round's plan
+        assert set(parents[collect[r]]) & set(collect.values()) == ({collect[r - 1]} if r >= 2 else set())
+        assert key[("plan", r)][0] in parents[collect[r]]
+
+
+def test_evaluations_count_every_sample_up_to_their_round(pipelined):
+    _, store = pipelined
+    jobs = store.table("jobs", run="p").query("status == 'done'")
+    ev = store.table("evaluations", run="p")
+    assert ev.iteration.tolist() == [1, 2, 3, 4]
+    counted = jobs[jobs.kind.isin(["train", "estimate", "collect"])].groupby("round").samples.sum().cumsum()
+    np.testing.assert_array_equal(ev.samples, counted)
+
+
+def test_the_next_round_trains_while_this_round_is_estimated(pipelined):
+    _, store = pipelined
+    jobs = store.table("jobs", run="p").query("status == 'done'")
+    overlaps = 0
+    for r in range(1, 4):
+        chain_end = jobs[(jobs["round"] == r) & jobs.kind.isin(["estimate", "plan", "collect"])].end.max()
+        overlaps += int((jobs[(jobs["round"] == r + 1) & (jobs.kind == "train")].start < chain_end).any())
+    assert overlaps == 3  # with the barrier (``run``) no round r+1 job starts before round r's collect ends
+
+
+def test_a_killed_pipelined_run_resumes_to_the_same_tables(pipelined, tmp_path):
+    task, store = pipelined
+    killed_and_resumed(task, tmp_path, "p", "--checkpoint-every", "5", train_jobs=5)
+    assert_equal_tables(tmp_path, "p", store.root, "p", ["evaluations", "adp", "plans", "training"])
+    done = open_store(tmp_path).table("jobs", run="p").query("status == 'done'")
+    assert done.key.is_unique
+
+
+def test_inline_runs_the_oldest_round_first(tmp_path):
+    """One slot: the round's estimate overtakes the next round's train jobs queued before it."""
+    task = tmp_path / "pipelined.toml"
+    task.write_text(PIPELINED.replace("rounds = 4", "rounds = 2"))
+    out = run_cli("run", task, "--store", tmp_path / "s", "--name", "p", "--workers", "0")
+    assert out.returncode == 0, out.stderr
+    jobs = open_store(tmp_path / "s").table("jobs", run="p").sort_values("start")
+    order = list(zip(jobs.kind, jobs["round"], strict=True))
+    round_1 = [("train", 1)] * 3 + [("estimate", 1), ("plan", 1), ("collect", 1), ("evaluate", 1)]
+    assert order[:7] == round_1  # round 2's train jobs were made after round 1's first one, and waited
+    assert order[7:10] == [("train", 2)] * 3
+
+
+def test_pipelined_refuses_adaptive_budgets():
+    with pytest.raises(TaskError, match=r"^avi.pipelined: .*avi.stop_success = 0"):
+        parse_task(PIPELINED.replace("pipelined = true", "pipelined = true\nstop_success = 0.9"))

@@ -39,17 +39,22 @@ def describe(record: dict[str, Any]) -> str:
     return text
 
 
-def progress_printer(echo: Echo, tty: bool) -> Callable[[str, Any, int, int], None]:
+def progress_printer(echo: Echo, tty: bool, per_round: int | None = None) -> Callable[[str, Any, int, int], None]:
     """Live job progress of the training batches: a bar on a terminal, a line per finished job (and
-    per tenth of a long job) otherwise."""
+    per tenth of a long job) otherwise. ``per_round``: count each round's train jobs against this
+    many, not against the batch's (a pipelined run is one batch of all rounds)."""
     bars: dict[int, tqdm] = {}  # round -> its training bar
     shown: dict[str, int] = {}  # job key -> tenths of its progress already printed (non-terminal output)
     running: dict[str, str] = {}  # job key -> its latest progress, for the bar's postfix
+    finished: dict[int, int] = {}  # round -> its train jobs done or found (with ``per_round``)
 
     def on_event(what: str, outcome: Any, done: int, total: int) -> None:
         spec = outcome.spec
         if spec.kind != "train":
             return
+        if per_round is not None:
+            finished[spec.round] = finished.get(spec.round, 0) + (what != "progress")
+            done, total = finished[spec.round], per_round
         if tty:
             bar = bars.get(spec.round)
             if bar is None:

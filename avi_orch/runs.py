@@ -163,7 +163,9 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
              f"workers, store {store.location}" + (" (resuming)" if offset else ""))
         if req.dask and (link := getattr(factory(), "dashboard", "")):
             echo(f"Dask dashboard: {link}")
-        scheduler = Scheduler(store, run, factory, clock_offset=offset, on_event=progress_printer(echo, req.tty),
+        per_round = sum(map(len, task.edges)) * task.avi.train_chunks if task.avi.pipelined else None
+        scheduler = Scheduler(store, run, factory, clock_offset=offset,
+                              on_event=progress_printer(echo, req.tty, per_round),
                               job_timeout=req.job_timeout, checkpoint_every=req.checkpoint_every,
                               checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts,
                               slots=None if req.dask else n_workers + 1 if n_workers else 1)

@@ -1,11 +1,13 @@
 """``avi.pipelined``: the rounds as one job graph, an edge's next round beside this round's estimate."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from avi_orch import open_store
+from avi_orch.progress import progress_printer
 from avi_orch.task import TaskError, parse_task
 
 from .conftest import JOBS
@@ -90,3 +92,14 @@ def test_inline_runs_the_oldest_round_first(tmp_path):
 def test_pipelined_refuses_adaptive_budgets():
     with pytest.raises(TaskError, match=r"^avi.pipelined: .*avi.stop_success = 0"):
         parse_task(PIPELINED.replace("pipelined = true", "pipelined = true\nstop_success = 0.9"))
+
+
+def test_progress_counts_each_round_by_itself():
+    """A pipelined run is one batch of every round: each round's train jobs count against that round's."""
+    lines: list[str] = []
+    show = progress_printer(lines.append, False, per_round=2)
+    for i, r in enumerate([1, 2, 1], start=1):
+        spec = SimpleNamespace(kind="train", round=r, edge=f"e{i}", key=str(i))
+        show("done", SimpleNamespace(spec=spec, meta={}), i, 9)
+    assert [line.split()[3] for line in lines] == ["1/2", "1/2", "2/2"]
+    assert [line.split()[1] for line in lines] == ["1", "2", "1"]

@@ -8,6 +8,7 @@ nothing finished), sharing between runs and option reuse across tasks.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from functools import partial
 from typing import Any
@@ -194,14 +195,17 @@ class AAVI:
         round i-1's collect made (``run`` trains it from round i's). So round i's estimate, plan,
         collect and evaluation run beside round i+1's training, and no core waits for them; the
         scheduler runs the oldest round's jobs first. Round i estimates from the D it trained from, and
-        its collect extends round i-1's D, so D still gathers every plan walk. Every job is decided from
-        stored outputs alone, so a resumed run makes the same jobs."""
+        its collect extends round i-1's D, so D still gathers every plan walk. Adaptive budgets lag
+        the same way: round i+1's grants and stop priors come from round i-1. Every job is decided
+        from stored outputs alone, so a resumed run makes the same jobs."""
         avi, rounds, n = self.task.avi, self.task.avi.rounds, len(self.options)
-        budgets = Budgets(avi, self.task.learner_config(), self.learner.budget, n)  # off: the task says so
+        first = Budgets(avi, self.task.learner_config(), self.learner.budget, n)
+        budgets = {1: first, 2: first}  # round -> its grants and stop rules (round i's results: i + 2)
         chunk_of: dict[str, tuple[int, int]] = {}
         made_by = {1: distribution, 2: distribution}  # round -> the D it trains from (round i's collect: i + 2)
         trained: dict[int, list[str]] = {i: [""] * n for i in range(1, rounds + 1)}
-        waiting: dict[int, list[tuple[int, str]]] = {}  # round -> (option, previous) waiting for that round's D
+        metas: dict[int, list[dict[str, Any]]] = {i: [{} for _ in range(n)] for i in range(1, rounds + 1)}
+        waiting: dict[int, list[tuple[int, str]]] = {}  # round -> (option, previous) waiting for its D or budgets
         plans: dict[int, JobSpec] = {}
         collected: set[int] = set()
         closed: set[int] = set()
@@ -211,19 +215,36 @@ class AAVI:
         def d_of(i: int) -> str | None:
             return made_by[i] if avi.alternation else distribution
 
-        def known(i: int) -> bool:
-            return not avi.alternation or i in made_by
+        def ready(i: int) -> bool:
+            """Round i's train jobs can be made: its D and its budgets are known."""
+            return (not avi.alternation or i in made_by) and i in budgets
 
         def train(o: int, i: int, chunk: int, previous: str | None) -> JobSpec:
-            return self._train_job(o, chunk, previous, round_=i, distribution=d_of(i), budgets=budgets,
+            return self._train_job(o, chunk, previous, round_=i, distribution=d_of(i), budgets=budgets[i],
                                    chunk_of=chunk_of)
+
+        def released() -> list[JobSpec]:
+            return [train(o, i, 1, previous) for i in sorted(waiting) if ready(i) for o, previous in waiting.pop(i)]
 
         def collect(i: int) -> list[JobSpec]:
             """Round i's collect, once its plan and round i-1's D are in."""
-            if not avi.alternation or i not in plans or not known(i + 1) or i in collected:
+            if not avi.alternation or i not in plans or (i + 1) not in made_by or i in collected:
                 return []
             collected.add(i)
             return [self._collect(plans[i], trained[i], d_of(i + 1))]
+
+        def grant() -> None:
+            """Round i+2's budgets from round i's outcomes and plan, in round order (the pool carries over)."""
+            i = max(budgets) - 1
+            while first.on and i in plans and i + 2 <= rounds:
+                after = budgets[i + 1].copy()  # the pool as the grants for round i+1 left it
+                after.extra = list(budgets[i].extra)  # what round i was granted, which its metas used
+                after.next_round(metas[i], self._plan_options(plans[i].key), self._estimated_success(plans[i]))
+                budgets[i + 2] = after
+                i += 1
+
+        if not first.on:
+            budgets.update(dict.fromkeys(range(3, rounds + 1), first))
 
         def follow(outcome: Any) -> list[JobSpec]:
             nonlocal evaluated
@@ -233,6 +254,7 @@ class AAVI:
                 samples[i] += int(outcome.meta["samples"])
             if spec.kind == "train":
                 o, chunk = chunk_of[spec.key]
+                metas[i][o] = _merged(metas[i][o], outcome.meta)
                 if chunk < avi.train_chunks and not outcome.meta.get("stopped_early"):
                     return [train(o, i, chunk + 1, spec.key)]
                 trained[i][o] = spec.key
@@ -240,9 +262,7 @@ class AAVI:
                     q, _, t = self.options[o]
                     self.store.add_ref(self.scheduler.run, spec.key, "train", option_name(self.names, q, t), i,
                                        self.scheduler.wall())
-                if i < rounds and known(i + 1):
-                    made.append(train(o, i + 1, 1, spec.key))
-                elif i < rounds:
+                if i < rounds:
                     waiting.setdefault(i + 1, []).append((o, spec.key))
                 if all(trained[i]):
                     made.append(self._estimate(trained[i], d_of(i), i))
@@ -250,13 +270,14 @@ class AAVI:
                 made.append(self._plan(spec))
             elif spec.kind == "plan":
                 plans[i] = spec
+                grant()
                 made += collect(i)
             elif spec.kind == "collect":
                 made_by[i + 2] = spec.key
-                made += [train(o, i + 2, 1, previous) for o, previous in waiting.pop(i + 2, [])]
                 made += collect(i + 1)
             elif spec.kind == "evaluate":
                 self._report(spec, rounds)
+            made += released()
             if spec.kind == ("collect" if avi.alternation else "plan"):
                 closed.add(i)  # the round's last counted job: its evaluation's sample count is known
             while evaluated + 1 in closed:  # evaluations in round order (collects run in round order too)
@@ -337,6 +358,11 @@ class Budgets:
         self.extra = [0] * n_options
         self.prior: list[float | None] = [None] * n_options
         self.pool = 0  # unused budget not granted yet
+
+    def copy(self) -> Budgets:
+        out = copy.copy(self)
+        out.extra, out.prior = list(self.extra), list(self.prior)
+        return out
 
     def learner(self, o: int, chunk: int = 1, chunks: int = 1) -> dict[str, Any]:
         """Option o's learner config: the task's, with its granted budget (its ``chunk``-th share of

@@ -175,10 +175,6 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
     if learner_kind == "spectrl":  # the reference's spec of a built-in layout, made explicit (job identity)
         learner = replace(learner, spec=spec_of(learner.spec, section.built_in))
     avi = build(AVIConfig, raw.get("avi", {}), "avi.")
-    if avi.pipelined and avi.stop_success > 0:
-        raise TaskError("avi.pipelined: adaptive budgets (avi.stop_success) grant a round's budgets from the round "
-                        "before's plan, which a pipelined round does not wait for; set avi.stop_success = 0 or "
-                        "avi.pipelined = false")
     return Task(name=name, seed=seed, algorithm=algorithm, family=kind, env=section.env, regions=regions,
                 edges=edges, horizon=section.horizon, option_horizon=section.option_horizon, gamma=section.gamma,
                 learner_kind=learner_kind, learner=learner,

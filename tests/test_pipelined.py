@@ -8,7 +8,7 @@ import pytest
 
 from avi_orch import open_store
 from avi_orch.progress import progress_printer
-from avi_orch.task import TaskError, parse_task
+from avi_orch.task import parse_task
 
 from .conftest import JOBS
 from .test_resume import assert_equal_tables, killed_and_resumed, run_cli
@@ -89,9 +89,30 @@ def test_inline_runs_the_oldest_round_first(tmp_path):
     assert order[7:10] == [("train", 2)] * 3
 
 
-def test_pipelined_refuses_adaptive_budgets():
-    with pytest.raises(TaskError, match=r"^avi.pipelined: .*avi.stop_success = 0"):
-        parse_task(PIPELINED.replace("pipelined = true", "pipelined = true\nstop_success = 0.9"))
+def test_adaptive_budgets_lag_a_round_too(tmp_path):
+    """Pipelined, round i+1 starts before round i's estimate: its stop prior is round i-1's estimated success."""
+    task = tmp_path / "budgets.toml"
+    task.write_text(PIPELINED.replace("pipelined = true", "pipelined = true\nstop_success = 0.5\nstop_window = 10"))
+    out = run_cli("run", task, "--store", tmp_path / "s", "--name", "b")
+    assert out.returncode == 0, out.stderr
+    store = open_store(tmp_path / "s")
+    train = store.table("jobs", run="b").query("status == 'done' and kind == 'train'")
+    adp = store.table("adp", run="b").drop_duplicates(["iteration", "source", "option"])
+    estimated = {(r.iteration, r.source, int(r.option)): r.success for r in adp.itertuples()}
+    parsed = parse_task(PIPELINED)
+    checked = 0
+    for key, r in zip(train.key, train["round"], strict=True):
+        config = store.config(key)
+        prior = config["stop"]["prior"]
+        if r <= 2:
+            assert prior is None  # nothing was estimated before round 2 started
+            continue
+        q = config["source"]
+        assert prior == estimated[(r - 2, parsed.regions.names[q], parsed.edges[q].index(config["target"]))]
+        checked += 1
+    assert checked == 2 * 3 and any(store.meta(k).get("stopped_early") for k in train.key)
+    killed_and_resumed(task, tmp_path / "k", "b", "--checkpoint-every", "5", train_jobs=4)
+    assert_equal_tables(tmp_path / "k", "b", tmp_path / "s", "b", ["evaluations", "adp", "plans", "training"])
 
 
 def test_progress_counts_each_round_by_itself():

@@ -93,11 +93,11 @@ def task_with_engine(task: str, engine: str, folder: Path, rounds: int | None = 
     return str(out)
 
 
-def run_task(args: argparse.Namespace, task: str, label: str) -> None:
+def run_task(args: argparse.Namespace, task: str, label: str, store_path: str) -> None:
     from avi_orch import open_store
 
     name = f"{args.name or f'bench-{Path(args.task).stem}-{int(time.time())}'}-{label}"
-    cmd = [sys.executable, "-m", "avi_orch.cli", "run", task, "--store", args.store, "--name", name]
+    cmd = [sys.executable, "-m", "avi_orch.cli", "run", task, "--store", store_path, "--name", name]
     if args.seed is not None:
         cmd += ["--seed", str(args.seed)]
     if args.workers is not None:
@@ -105,7 +105,7 @@ def run_task(args: argparse.Namespace, task: str, label: str) -> None:
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     total = time.perf_counter() - t0
-    store = open_store(args.store)
+    store = open_store(store_path)
     ev = store.table("evaluations", run=name)
     jobs = store.table("jobs", run=name)
     print(f"[{label}] task {args.task}  run {name}  rounds {len(ev)}")
@@ -151,7 +151,9 @@ def main() -> None:
         for engine in engines:
             for pipelined in graphs:
                 task = task_with_engine(args.task, engine, Path(args.store) / "tasks", args.rounds, pipelined)
-                run_task(args, task, engine + ("-pipelined" if pipelined else ""))
+                # its own store: round 1 is the same jobs either way, and must not be found done
+                store = f"{args.store}-pipelined" if pipelined else args.store
+                run_task(args, task, engine + ("-pipelined" if pipelined else ""), store)
     if args.skip_throughput:
         return
     for b in (1, 60, 4096):

@@ -201,6 +201,8 @@ class AAVI:
         avi, rounds, n = self.task.avi, self.task.avi.rounds, len(self.options)
         first = Budgets(avi, self.task.learner_config(), self.learner.budget, n)
         budgets = {1: first, 2: first}  # round -> its grants and stop rules (round i's results: i + 2)
+        if not first.on:
+            budgets.update(dict.fromkeys(range(3, rounds + 1), first))
         chunk_of: dict[str, tuple[int, int]] = {}
         made_by = {1: distribution, 2: distribution}  # round -> the D it trains from (round i's collect: i + 2)
         trained: dict[int, list[str]] = {i: [""] * n for i in range(1, rounds + 1)}
@@ -208,7 +210,6 @@ class AAVI:
         waiting: dict[int, list[tuple[int, str]]] = {}  # round -> (option, previous) waiting for its D or budgets
         plans: dict[int, JobSpec] = {}
         collected: set[int] = set()
-        closed: set[int] = set()
         samples = dict.fromkeys(range(1, rounds + 1), 0)
         evaluated = 0
 
@@ -243,9 +244,6 @@ class AAVI:
                 budgets[i + 2] = after
                 i += 1
 
-        if not first.on:
-            budgets.update(dict.fromkeys(range(3, rounds + 1), first))
-
         def follow(outcome: Any) -> list[JobSpec]:
             nonlocal evaluated
             spec, made = outcome.spec, []
@@ -278,9 +276,8 @@ class AAVI:
             elif spec.kind == "evaluate":
                 self._report(spec, rounds)
             made += released()
-            if spec.kind == ("collect" if avi.alternation else "plan"):
-                closed.add(i)  # the round's last counted job: its evaluation's sample count is known
-            while evaluated + 1 in closed:  # evaluations in round order (collects run in round order too)
+            # evaluations in round order, once the round's last counted job (collect, else plan) is in
+            while (evaluated + 3 in made_by) if avi.alternation else (evaluated + 1 in plans):
                 evaluated += 1
                 made.append(self._evaluation(plans[evaluated], trained[evaluated],
                                              sum(samples[r] for r in range(1, evaluated + 1)), evaluated))

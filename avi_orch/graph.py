@@ -343,14 +343,16 @@ class Budgets:
     """Adaptive budgets (``avi.stop_success`` > 0; docs/TASKS.md). Each round every option gets its
     learner's budget (ARS iterations, TD3 steps) plus what ``next_round`` granted it, and a stop rule
     with its last estimation success as the prior. What options that stopped left unused goes, in the
-    next round, to options that did not stop: those on the current plan first, in plan order, at most
-    one base budget each; the rest waits for a later round. Everything is decided from stored outputs,
-    so a resumed run makes the same jobs. With ``stop_success = 0`` nothing changes: no job's
-    identity carries a stop rule or a changed budget."""
+    next round, to options that did not stop: those on the current plan first, in plan order (or
+    the weakest first, ``avi.reallocate_order``), at most one base budget each; the rest waits for a
+    later round. Everything is decided from stored outputs, so a resumed run makes the same jobs.
+    With ``stop_success = 0`` nothing changes: no job's identity carries a stop rule or a changed
+    budget."""
 
     def __init__(self, avi: Any, config: dict[str, Any], field: str, n_options: int) -> None:
         self.on = avi.stop_success > 0
         self.success, self.window, self.reallocate = float(avi.stop_success), int(avi.stop_window), avi.reallocate
+        self.weakest_first = avi.reallocate_order == "weakest"
         self.config, self.field, self.base = config, field, int(config[field])
         self.extra = [0] * n_options
         self.prior: list[float | None] = [None] * n_options
@@ -384,6 +386,8 @@ class Budgets:
             return
         learning = [o for o in range(len(metas)) if not stopped[o]]
         first = [o for o in dict.fromkeys(plan) if not stopped[o]]
+        if self.weakest_first:  # the option that limits the plan most gets the pool first (stable: ties in plan order)
+            first.sort(key=lambda o: self.prior[o] if self.prior[o] is not None else 0.0)
         for o in first + [o for o in learning if o not in first]:
             give = min(self.pool, self.base)
             self.extra[o], self.pool = give, self.pool - give

@@ -52,6 +52,10 @@ class AVIConfig:
     stop_window: int = setting(100, "Training rollouts (ARS) or episodes (TD3) the stop rule looks back over.", gt=0)
     reallocate: bool = setting(True, "With `stop_success`: the budget options leave unused goes to options still "
                                      "learning next round, those on the plan first (at most one budget extra each).")
+    reallocate_order: str = setting("plan", "With `reallocate`: which of the plan's options still learning get the "
+                                            "unused budget first: in plan order, or the weakest first (lowest "
+                                            "estimated success, ties in plan order).",
+                                    choices=("plan", "weakest"))
     train_chunks: int = setting(1, "Split each option's round of training into this many chained jobs, each with "
                                    "its share of the budget, so that a worker freed by one edge takes up the next "
                                    "piece of another (more edges than workers keep every core busy); 1: one job "

@@ -44,7 +44,7 @@ def test_ars_ends_its_round_once_the_rule_holds():
 
 
 def test_unused_budget_goes_to_learning_options_on_the_plan_first():
-    avi = SimpleNamespace(stop_success=0.9, stop_window=10, reallocate=True)
+    avi = SimpleNamespace(stop_success=0.9, stop_window=10, reallocate=True, reallocate_order="plan")
     budgets = Budgets(avi, {"iterations": 100, "top": 5}, "iterations", 5)
     assert budgets.learner(0) == {"iterations": 100, "top": 5}
     # options 0 and 1 stopped after 20 and 50 iterations: 130 left over; 2, 3, 4 kept learning
@@ -56,9 +56,28 @@ def test_unused_budget_goes_to_learning_options_on_the_plan_first():
     assert budgets.learner(3) == {"iterations": 200, "top": 5}
     assert budgets.stop(0) == {"stop": {"success": 0.9, "window": 10, "prior": 0.95}}
     assert budgets.stop(3)["stop"]["prior"] is None  # no estimate of it: the rule alone decides
-    off = Budgets(SimpleNamespace(stop_success=0.0, stop_window=10, reallocate=True), {"iterations": 100},
+    off = Budgets(SimpleNamespace(stop_success=0.0, stop_window=10, reallocate=True, reallocate_order="plan"),
+                  {"iterations": 100},
                   "iterations", 2)
     assert not off.on and off.stop(0) == {}  # the paper's setting: no stop rule in any job's identity
+
+
+def test_weakest_first_gives_the_pool_to_the_plan_option_of_lowest_estimated_success():
+    avi = SimpleNamespace(stop_success=0.9, stop_window=10, reallocate=True, reallocate_order="weakest")
+    budgets = Budgets(avi, {"steps": 100}, "steps", 5)
+    # 0 and 1 stopped (150 left over); the plan 0 → 3 → 2 → 4 has 3, 2, 4 still learning
+    metas = [{"used": 20, "stopped_early": True}, {"used": 30, "stopped_early": True},
+             {"used": 100, "stopped_early": False}, {"used": 100, "stopped_early": False},
+             {"used": 100, "stopped_early": False}]
+    budgets.next_round(metas, plan=[0, 3, 2, 4], success=[0.95, 0.9, 0.1, 0.6, 0.1])
+    assert budgets.extra == [0, 0, 100, 0, 50]  # 2 and 4 tie at 0.1: plan order between them; 3 gets nothing
+    plan_order = Budgets(SimpleNamespace(**vars(avi) | {"reallocate_order": "plan"}), {"steps": 100}, "steps", 5)
+    plan_order.next_round(metas, plan=[0, 3, 2, 4], success=[0.95, 0.9, 0.1, 0.6, 0.1])
+    assert plan_order.extra == [0, 0, 50, 100, 0]  # the documented default: plan order
+    unknown = Budgets(avi, {"steps": 100}, "steps", 3)
+    unknown.next_round([{"used": 10, "stopped_early": True}, {"used": 100}, {"used": 100}], plan=[0, 1, 2],
+                       success=[0.95, 0.5, np.nan])
+    assert unknown.extra == [0, 0, 90]  # no estimate counts as 0: the option never measured goes first
 
 
 def test_adaptive_run_spends_fewer_samples_and_resumes_identically(tmp_path):

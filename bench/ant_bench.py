@@ -71,6 +71,42 @@ def ours(total: int, warmup: int = 500, train_every: int = 1, autograd: bool = F
     return {"steps_per_s": progress.steps / wall, "update_ms": update_ms, "env_ms": env_ms}
 
 
+def update_bursts(rounds: int = 40, burst: int = 50) -> dict[str, float]:
+    """The train step alone, avi-orch's (hand-written and autograd) and the plain loop's, from replay
+    buffers holding the same random transitions, in bursts of ``burst`` updates taken in turn,
+    ``rounds`` times: each round's ratios are of neighbouring bursts, so the machine's drift (large
+    on these shared cores) hits all three alike. Returns median ms per update and median ratios."""
+    import plain_td3
+    import torch
+
+    from avi_orch.learners.td3 import TD3, TD3Config
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    n = 5000
+    obs, act = rng.normal(size=(n, 30)).astype(np.float32), rng.uniform(-30, 30, (n, 8)).astype(np.float32)
+    rew, nxt = -rng.uniform(0, 10, n).astype(np.float32), rng.normal(size=(n, 30)).astype(np.float32)
+    ours_, autograd, plain = TD3(30, 8, np.full(8, 30.0), TD3Config(), 0), TD3(30, 8, np.full(8, 30.0),
+                                                                                TD3Config(), 0), plain_td3.PlainTD3()
+    for i in range(n):
+        ours_.remember(obs[i], act[i], float(rew[i]), nxt[i], False)
+        autograd.remember(obs[i], act[i], float(rew[i]), nxt[i], False)
+        plain.add(obs[i], act[i], float(rew[i]), nxt[i], False)
+    steps = {"hand-written": ours_.update, "autograd": autograd.update_autograd, "plain": plain.update}
+    ms: dict[str, list[float]] = {k: [] for k in steps}
+    for r in range(rounds + 2):
+        for name, update in steps.items():
+            t0 = time.perf_counter()
+            for _ in range(burst):
+                update()
+            if r >= 2:  # two rounds of warm-up
+                ms[name].append(1000 * (time.perf_counter() - t0) / burst)
+    a, g, p = (np.array(ms[k]) for k in steps)
+    return {"hand-written": float(np.median(a)), "autograd": float(np.median(g)), "plain": float(np.median(p)),
+            "hand-written / plain": float(np.median(a / p)), "hand-written / autograd": float(np.median(a / g)),
+            "autograd / plain": float(np.median(g / p))}
+
+
 def throughput(steps: int) -> None:
     import plain_td3
 
@@ -84,11 +120,11 @@ def throughput(steps: int) -> None:
             print(f"  trial {trial + 1} {name:22}: {r['steps_per_s']:6.1f} env steps/s, "
                   f"update {r['update_ms']:.2f} ms, env step {r['env_ms']:.3f} ms", flush=True)
     mean = {name: float(np.mean([r["steps_per_s"] for r in rs])) for name, rs in results.items()}
-    update = {name: float(np.mean([r["update_ms"] for r in rs])) for name, rs in results.items()}
-    print(f"TD3 update on one core: hand-written {update['avi-orch']:.2f} ms, autograd "
-          f"{update['avi-orch autograd']:.2f} ms, plain loop {update['plain']:.2f} ms; hand-written / plain "
-          f"{update['avi-orch'] / update['plain']:.2f}, hand-written / autograd "
-          f"{update['avi-orch'] / update['avi-orch autograd']:.2f}")
+    u = update_bursts()
+    print(f"TD3 update on one core (40 rounds of 50-update bursts in turn, medians): hand-written "
+          f"{u['hand-written']:.2f} ms, autograd {u['autograd']:.2f} ms, plain loop {u['plain']:.2f} ms; "
+          f"hand-written / plain {u['hand-written / plain']:.3f}, hand-written / autograd "
+          f"{u['hand-written / autograd']:.3f}, autograd / plain {u['autograd / plain']:.3f}")
     print(f"TD3 env steps/s on one core (300-300, batch 100): avi-orch {mean['avi-orch']:.1f} "
           f"(= updates/s), plain {mean['plain']:.1f} (= updates/s), ratio {mean['avi-orch'] / mean['plain']:.2f}x; "
           f"with the paper's one update per 2 env steps {mean['avi-orch train_every=2']:.1f} "

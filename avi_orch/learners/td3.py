@@ -23,11 +23,14 @@ as one module with stacked weights (one batched matmul per layer, one optimiser
 step), gradients written by hand into preallocated buffers (``_Backprop``; the
 actor's loss reaches the action through critic 1 without critic weight
 gradients), one call of the fused Adam kernel per optimiser (``adam_step``) and
-one foreach lerp for the target networks. One update at the ant's sizes is then
-0.66 of the plain loop's and 0.86 of the same step by autograd
-(``update_autograd``); about three quarters of it is the matmuls themselves, at
-this CPU's fp32 rate. The env step (one mujoco call) is about a tenth of a
-training step.
+one foreach lerp for the target networks; output layers with one column as a
+multiply and a sum (``last_layer``), activations in place. One update at the
+ant's sizes is then 0.62 of the plain loop's and 0.85 of the same step by
+autograd (``update_autograd``; interleaved bursts, ``update_bursts``). Three
+quarters of it are the matmuls themselves: about 129M multiply-adds, which this
+machine's cores (AVX2 and FMA, no AVX-512 or AMX; bf16 matmuls run at about 3
+GFLOP/s, so there is no bf16 option) do at 70-89 GFLOP/s, 3.1 ms at best. The env
+step (one mujoco call) is about a tenth of a training step.
 """
 
 from __future__ import annotations
@@ -133,7 +136,10 @@ class Actor(nn.Module):
         self.bound = bound  # per action dimension; not a parameter, so not in the state_dict
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs) * self.bound
+        # the layers of ``net`` by hand, activations in place: a third fewer tensors than Sequential
+        l1, _, l2, _, l3, _ = self.net
+        h = nn.functional.linear(nn.functional.linear(obs, l1.weight, l1.bias).relu_(), l2.weight, l2.bias).relu_()
+        return nn.functional.linear(h, l3.weight, l3.bias).tanh_() * self.bound
 
 
 class TwinCritic(nn.Module):
@@ -157,15 +163,21 @@ class TwinCritic(nn.Module):
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Q of both critics, (2, B)."""
-        h = torch.relu(torch.baddbmm(self.b1, obs.expand(2, *obs.shape), self.w1))
-        h = torch.relu(torch.baddbmm(torch.baddbmm(self.b2, h, self.w2h), act.expand(2, *act.shape), self.w2a))
-        return torch.baddbmm(self.b3, h, self.w3).squeeze(-1)
+        h = torch.baddbmm(self.b1, obs.expand(2, *obs.shape), self.w1).relu_()
+        h = torch.baddbmm(self.b2, h, self.w2h).baddbmm_(act.expand(2, *act.shape), self.w2a).relu_()
+        return last_layer(h, self.w3, self.b3)
 
     def first(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Q of the first critic alone, (B,): what the actor's loss needs."""
         h = torch.relu(torch.addmm(self.b1[0], obs, self.w1[0]))
         h = torch.relu(torch.addmm(torch.addmm(self.b2[0], h, self.w2h[0]), act, self.w2a[0]))
         return torch.addmm(self.b3[0], h, self.w3[0]).squeeze(-1)
+
+
+def last_layer(h: torch.Tensor, w3: torch.Tensor, b3: torch.Tensor) -> torch.Tensor:
+    """Both critics' output layer, (2, B): ``h @ w3 + b3`` as a multiply and a sum, since a batched
+    matmul with one output column runs about 4× slower than that on this CPU's BLAS."""
+    return torch.sum(h * w3.transpose(1, 2), -1) + b3[:, :, 0]
 
 
 def adam_step(opt: torch.optim.Adam) -> None:
@@ -211,13 +223,14 @@ class _Backprop:
         obs2, act2 = obs.expand(2, *obs.shape), act.expand(2, *act.shape)
         h1 = torch.baddbmm(c.b1, obs2, c.w1).relu_()
         h2 = torch.baddbmm(c.b2, h1, c.w2h).baddbmm_(act2, c.w2a).relu_()
-        q = torch.baddbmm(c.b3, h2, c.w3)  # (2, B, 1)
+        q = last_layer(h2, c.w3, c.b3).unsqueeze(-1)  # (2, B, 1)
         err = q - target.view(1, n, 1)
         g3 = err.clamp(-1.0, 1.0).div_(n)  # d loss / d q
         loss = nn.functional.huber_loss(q, target.view(1, n, 1).expand_as(q), reduction="sum") / n
-        torch.bmm(h2.transpose(1, 2), g3, out=c.w3.grad)
+        # the output layer's products with one column as broadcasts (see last_layer)
+        torch.sum(h2 * g3, 1, out=c.w3.grad.view(2, -1))
         torch.sum(g3, 1, keepdim=True, out=c.b3.grad)
-        g2 = torch.ops.aten.threshold_backward(torch.bmm(g3, c.w3.transpose(1, 2)), h2, 0)
+        g2 = torch.ops.aten.threshold_backward(g3 * c.w3.transpose(1, 2), h2, 0)
         torch.bmm(h1.transpose(1, 2), g2, out=c.w2h.grad)
         torch.bmm(act2.transpose(1, 2), g2, out=c.w2a.grad)
         torch.sum(g2, 1, keepdim=True, out=c.b2.grad)
@@ -236,7 +249,7 @@ class _Backprop:
         act = tanh * bound
         h1 = torch.addmm(c.b1[0], obs, c.w1[0]).relu_()
         h2 = torch.addmm(c.b2[0], h1, c.w2h[0]).addmm_(act, c.w2a[0]).relu_()
-        loss = -float(torch.addmm(c.b3[0], h2, c.w3[0]).mean())
+        loss = -float(torch.mv(h2, c.w3[0, :, 0]).mean() + c.b3[0, 0, 0])
         g2 = torch.ops.aten.threshold_backward(c.w3[0].t().expand(n, -1) * (-1.0 / n), h2, 0)
         g_pre = (g2 @ c.w2a[0].t()).mul_(bound).mul_(1.0 - tanh * tanh)  # through × bound and tanh
         torch.mm(g_pre.t(), a2, out=l3.weight.grad)

@@ -29,8 +29,9 @@ ant's sizes is then 0.62 of the plain loop's and 0.85 of the same step by
 autograd (``update_autograd``; interleaved bursts, ``update_bursts``). Three
 quarters of it are the matmuls themselves: about 129M multiply-adds, which this
 machine's cores (AVX2 and FMA, no AVX-512 or AMX; bf16 matmuls run at about 3
-GFLOP/s, so there is no bf16 option) do at 70-89 GFLOP/s, 3.1 ms at best. The env
-step (one mujoco call) is about a tenth of a training step.
+GFLOP/s, so there is no bf16 option) do at 70-89 GFLOP/s: 2.9-3.2 ms at best
+(docs/RESULTS.md, "TD3's train step"). The env step (one mujoco call) is about a
+tenth of a training step.
 """
 
 from __future__ import annotations

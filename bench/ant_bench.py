@@ -86,12 +86,11 @@ def update_bursts(rounds: int = 40, burst: int = 50) -> dict[str, float]:
     n = 5000
     obs, act = rng.normal(size=(n, 30)).astype(np.float32), rng.uniform(-30, 30, (n, 8)).astype(np.float32)
     rew, nxt = -rng.uniform(0, 10, n).astype(np.float32), rng.normal(size=(n, 30)).astype(np.float32)
-    ours_, autograd, plain = TD3(30, 8, np.full(8, 30.0), TD3Config(), 0), TD3(30, 8, np.full(8, 30.0),
-                                                                                TD3Config(), 0), plain_td3.PlainTD3()
+    ours_, autograd = (TD3(30, 8, np.full(8, 30.0), TD3Config(), 0) for _ in range(2))
+    plain = plain_td3.PlainTD3()
     for i in range(n):
-        ours_.remember(obs[i], act[i], float(rew[i]), nxt[i], False)
-        autograd.remember(obs[i], act[i], float(rew[i]), nxt[i], False)
-        plain.add(obs[i], act[i], float(rew[i]), nxt[i], False)
+        for add in (ours_.remember, autograd.remember, plain.add):
+            add(obs[i], act[i], float(rew[i]), nxt[i], False)
     steps = {"hand-written": ours_.update, "autograd": autograd.update_autograd, "plain": plain.update}
     ms: dict[str, list[float]] = {k: [] for k in steps}
     for r in range(rounds + 2):

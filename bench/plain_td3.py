@@ -2,9 +2,10 @@
 
 One gymnasium env stepped per transition, two separate critics, PyTorch's
 default Adam, a per-step ``.item()``-style loss read-out, a per-parameter
-Python loop for the soft target update. ``PlainTD3.update`` is its train step. Same networks (300-300), batch 100,
-actor every step, targets every 2 steps, as avi-orch's TD3 at the reference's
-settings. Run directly: ``python bench/plain_td3.py STEPS``.
+Python loop for the soft target update (``PlainTD3.update`` is its train step).
+Same networks (300-300), batch 100, actor every step, targets every 2 steps, as
+avi-orch's TD3 at the reference's settings. Run directly:
+``python bench/plain_td3.py STEPS``.
 """
 
 from __future__ import annotations

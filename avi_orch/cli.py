@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import errno
-import json
 import signal
 import sys
 from pathlib import Path
@@ -16,7 +15,7 @@ from typing import NoReturn
 
 import click
 
-from avi_orch.config import check_name, check_number
+from avi_orch.config import INT64_MAX, check_name, check_number
 from avi_orch.families import FAMILIES
 from avi_orch.progress import setup_logging
 from avi_orch.reports import bound_report, evaluation_summary, format_table
@@ -32,7 +31,10 @@ from avi_orch.runs import (
     sweep_tasks,
 )
 from avi_orch.scheduler import check_dask, default_workers, process_pool, terminate_workers
-from avi_orch.store import PRUNED, DiskFull, StoreError
+from avi_orch.store import PRUNED, DiskFull, StoreError, StoreUnavailable
+from avi_orch.store.catalog import catalog_json
+from avi_orch.store.layout import MARKER, contents, unmake
+from avi_orch.store.objects import is_remote, local_path
 from avi_orch.store.payloads import payload_path
 from avi_orch.tables import TABLES, ResultStore, open_store, table
 from avi_orch.task import Task, TaskError, load_task, parse_task
@@ -58,12 +60,39 @@ def _catalog() -> str | None:
     return ctx.meta.get("avi_orch.catalog") if ctx is not None else None
 
 
+def _code(exc: BaseException) -> int:
+    """Exit status: 1 for a failure the user did not cause (a full disk, a store outage), 2 for bad input."""
+    return 1 if isinstance(exc, (DiskFull, StoreUnavailable)) else 2
+
+
 def _fail(message: str, code: int = 2) -> NoReturn:
     click.echo(f"avi-orch: error: {message}", err=True)
     sys.exit(code)
 
 
-@click.group()
+class AviOrch(click.Group):
+    """click's own usage errors in avi-orch's one-line format (exit 2), like every other error."""
+
+    def main(self, *args: object, **kwargs: object) -> object:  # type: ignore[override]
+        kwargs["standalone_mode"] = False
+        kwargs.setdefault("prog_name", "avi-orch")  # also under python -m avi_orch.cli
+        try:
+            code = super().main(*args, **kwargs)  # type: ignore[arg-type]
+        except click.exceptions.Abort:  # Ctrl-C or end of input at a prompt
+            click.echo("\ninterrupted", err=True)
+            sys.exit(130)
+        except click.ClickException as exc:
+            ctx = getattr(exc, "ctx", None)
+            if type(exc).__name__ == "NoArgsIsHelpError" and ctx is not None:  # bare 'avi-orch': its help
+                click.echo(ctx.get_help())
+                sys.exit(0)
+            where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+            text = " ".join(exc.format_message().split()).rstrip(".")  # one line, whatever click wrapped
+            _fail(text[:1].lower() + text[1:] + where if text else type(exc).__name__, exc.exit_code)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+@click.group(cls=AviOrch, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="avi-orch")
 @click.option("-v", "--verbose", is_flag=True, help="Show diagnostics (logging at DEBUG level).")
 def main(verbose: bool) -> None:
@@ -100,10 +129,11 @@ def _execute(req: RunRequest, seed: int | None = None, algorithm: str | None = N
     except RunFailed as exc:
         click.echo(exc.detail, err=True)
         _fail(str(exc), 1)
-    except DiskFull as exc:  # a failed run, not bad input: the run is marked interrupted
-        _fail(str(exc), 1)
+    except (DiskFull, StoreUnavailable) as exc:  # a failed run, not bad input: the run is marked interrupted
+        _fail(str(exc) + (f"; 'avi-orch resume {req.name or 'RUN'}' goes on from there"
+                          if isinstance(exc, StoreUnavailable) else ""), 1)
     except (RunError, StoreError, TaskError) as exc:
-        _fail(str(exc))
+        _fail(str(exc), _code(exc))
     except OSError as exc:  # outside the store's own methods (a run's lock, the scheduler's state file)
         where = exc.filename or req.store.root
         if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
@@ -156,11 +186,13 @@ def _check_options(name: str | None, seed: int | None, execution: dict[str, obje
         _fail(problem)
 
 
-def _store(path: str, create: bool = False) -> ResultStore:
+def _store(path: str, create: bool = False, readonly: bool = False) -> ResultStore:
+    """The store, or one line and exit: 2 for bad input, 1 for a failure (a full disk, a store that does
+    not answer). ``readonly``: the command only reads, so a read-only store works."""
     try:
-        return open_store(path, create=create, catalog=_catalog())
-    except StoreError as exc:  # a full disk is a failure, not bad input
-        _fail(str(exc), 1 if isinstance(exc, DiskFull) else 2)
+        return open_store(path, create=create, catalog=_catalog(), readonly=readonly)
+    except StoreError as exc:
+        _fail(str(exc), _code(exc))
     except OSError as exc:  # the store's folder itself cannot be made or read
         _fail(f"--store {path}: {exc.strerror or exc}")
 
@@ -183,7 +215,14 @@ def run(task_file: str, store_path: str, name: str | None, seed: int | None, for
     """Run TASK_FILE with A-AVI (running it again resumes)."""
     task = _task(task_file)
     _check_options(name, seed, execution)
-    _execute(RunRequest(task, _store(store_path, create=True), name, force=force, **execution), seed)
+    before = None if is_remote(store_path) else contents(local_path(store_path))
+    fresh = not is_remote(store_path) and not (before or set()) - {MARKER}
+    try:
+        _execute(RunRequest(task, _store(store_path, create=True), name, force=force, **execution), seed)
+    except SystemExit as exc:
+        if exc.code and fresh:  # refused before the run began (an unreachable --dask, say): no empty store left
+            unmake(local_path(store_path), before)
+        raise
 
 
 @main.command()
@@ -201,7 +240,11 @@ def resume(run_name: str, store_path: str, **execution: object) -> None:
         task = parse_task(info["task"], f"{run_name}/task.toml")
     except TaskError as exc:
         _fail(f"run {run_name!r}: its stored task no longer parses ({exc})")
-    origin = json.loads(info["options_from"]) if info["options_from"] else {}
+    try:
+        origin = catalog_json(info["options_from"], f"run {run_name}'s options_from", store.location) \
+            if info["options_from"] else {}
+    except StoreError as exc:
+        _fail(str(exc), _code(exc))
     _execute(RunRequest(task, store, run_name, options_from=origin.get("run"), **execution), info["seed"],
              origin.get("algorithm"))
 
@@ -231,9 +274,9 @@ def plan(task_file: str, options_from: str, store_path: str, name: str | None, a
 def status(run_name: str, store_path: str) -> None:
     """Rounds done and jobs done, running, failed and pending for RUN_NAME."""
     try:
-        click.echo(run_status(_store(store_path), run_name))
+        click.echo(run_status(_store(store_path, readonly=True), run_name))
     except (StoreError, RunError) as exc:
-        _fail(str(exc))
+        _fail(str(exc), _code(exc))
 
 
 @main.command()
@@ -244,12 +287,16 @@ def status(run_name: str, store_path: str) -> None:
                    "(their jobs stay done; only re-running an earlier round would need them).")
 def gc(store_path: str, yes: bool, replays: bool) -> None:
     """Remove artifacts that no run references (a dry run unless --yes)."""
+    from avi_orch.store.fsck import gc_refusal
+
     store = _store(store_path)
     try:
         with gc_lock(store):
+            if problem := gc_refusal(store):
+                _fail(problem)
             _collect_garbage(store, yes, replays)
     except (RunError, StoreError) as exc:
-        _fail(str(exc))
+        _fail(str(exc), _code(exc))
 
 
 def _collect_garbage(store: ResultStore, yes: bool, replays: bool) -> None:
@@ -285,7 +332,7 @@ def results(run_name: str | None, store_path: str, table_name: str, task_name: s
             fmt: str) -> None:
     """Print a results table (of RUN_NAME, or of every run)."""
     try:
-        store = open_store(store_path, catalog=_catalog())
+        store = open_store(store_path, catalog=_catalog(), readonly=True)
         if run_name and store.run_info(run_name) is None:
             _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
         df = store.table(table_name, run=run_name)
@@ -298,7 +345,7 @@ def results(run_name: str | None, store_path: str, table_name: str, task_name: s
                 _fail(f"--iteration: the {table_name} table has no rounds; leave --iteration out")
             df = df[df[column] == iteration]
     except StoreError as exc:
-        _fail(str(exc))
+        _fail(str(exc), _code(exc))
     click.echo(format_table(df, fmt))
 
 
@@ -309,7 +356,7 @@ def results(run_name: str | None, store_path: str, table_name: str, task_name: s
 def export(run_name: str, store_path: str, to_dir: str) -> None:
     """Write RUN_NAME's tables as plain Parquet files (read them with pandas.read_parquet)."""
     try:
-        store = open_store(store_path, catalog=_catalog())
+        store = open_store(store_path, catalog=_catalog(), readonly=True)
         if store.run_info(run_name) is None:
             _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
         out = Path(to_dir)
@@ -323,7 +370,7 @@ def export(run_name: str, store_path: str, to_dir: str) -> None:
             tmp.replace(out / f"{name}.parquet")
             click.echo(f"{out / (name + '.parquet')}: {len(df)} rows")
     except StoreError as exc:
-        _fail(str(exc))
+        _fail(str(exc), _code(exc))
     except OSError as exc:
         _fail(f"--to {to_dir}: cannot write there ({exc.strerror})")
 
@@ -344,7 +391,7 @@ def plot(runs_: tuple[str, ...], store_path: str, x_axis: str, y_axis: str, band
     try:
         data = plot_curves(_store(store_path), list(runs_), output, x_axis, y_axis, bands)
     except (StoreError, ValueError) as exc:
-        _fail(str(exc))
+        _fail(str(exc), _code(exc))
     except OSError as exc:
         _fail(f"-o {output}: cannot write the figure ({exc.strerror})")
     click.echo(f"wrote {output}: {data.task.nunique()} curves, {len(data)} points")
@@ -364,7 +411,7 @@ def show(run_name: str, store_path: str, iteration: int | None, trajectories: in
         check_number(trajectories, "--trajectories", {"ge": 0, "le": 1000}, whole=True)
         drawn = show_map(_store(store_path), run_name, output, iteration, trajectories)
     except (StoreError, ValueError) as exc:
-        _fail(str(exc))
+        _fail(str(exc), _code(exc))
     except OSError as exc:
         _fail(f"-o {output}: cannot write the map ({exc.strerror})")
     click.echo(f"wrote {output}: round {drawn['iteration']}, plan "
@@ -372,14 +419,29 @@ def show(run_name: str, store_path: str, iteration: int | None, trajectories: in
                              if drawn["plan_edges"] else ["(none)"]))
 
 
+MAX_SEEDS = 10_000  # a sweep's runs each get a thread, a lock and a catalog connection
+
+
 def _seeds(text: str) -> list[int]:
+    """``0-9`` or ``0,3,5`` (or both): distinct seeds in order; one ``TaskError`` line for anything else."""
     out: list[int] = []
+    fix = "give seeds like 0-9 or 0,3,5"
     for part in text.split(","):
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            out += list(range(int(lo), int(hi) + 1))
-        elif part.strip():
-            out.append(int(part))
+        part = part.strip()
+        if not part:
+            continue
+        lo_text, dash, hi_text = part.partition("-")
+        if not (lo_text.isdigit() and (not dash or hi_text.isdigit())):
+            raise TaskError(f"--seeds {text!r}: {part!r} is not a seed or a range of seeds; {fix}")
+        lo, hi = int(lo_text), int(hi_text) if dash else int(lo_text)
+        if hi < lo:
+            raise TaskError(f"--seeds {text!r}: the range {part} runs backwards; write it low to high, {hi}-{lo}")
+        if hi > INT64_MAX or hi - lo + 1 + len(out) > MAX_SEEDS:
+            raise TaskError(f"--seeds {text!r}: at most {MAX_SEEDS:,} seeds (and each below 2**63) in one sweep; "
+                            "split it into several sweeps")
+        out += [seed for seed in range(lo, hi + 1) if seed not in out]
+    if not out:
+        raise TaskError(f"--seeds {text!r}: no seeds; {fix}")
     return out
 
 
@@ -392,16 +454,17 @@ def _seeds(text: str) -> list[int]:
 @click.option("--workers", type=int, help="Worker processes shared by all runs (default: one per core).")
 def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...], workers: int | None) -> None:
     """Run TASK_FILE for several seeds (and overrides) at once; the runs' jobs interleave on one pool."""
-    try:
-        seed_list = _seeds(seeds)
-    except ValueError:
-        _fail(f"--seeds {seeds!r}: give seeds like 0-9 or 0,3,5")
     base = _task(task_file)
     try:
+        seed_list = _seeds(seeds)
         tasks = sweep_tasks(base, seed_list, list(overrides), task_file)
+        for run_name, _ in tasks:  # a run name is a folder name: checked before the store is made
+            check_name(run_name, "the sweep's run name (the task's name, the --set suffix and the seed)")
+        if workers is not None:
+            check_number(workers, "--workers", {"ge": 1, "le": 1024}, whole=True)  # the runs share one pool
     except TaskError as exc:
         _fail(str(exc))
-    _check_options(None, None, {"workers": workers})
+    _store(store_path, create=True).close()  # one line for a file, a link or a foreign folder as --store
     n_workers = default_workers() if workers is None else workers
     executor = process_pool(n_workers)
     click.echo(f"sweep: {len(tasks)} runs of {base.name} on {n_workers} workers, store {store_path}")
@@ -423,11 +486,11 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
 @store_option
 def runs(store_path: str) -> None:
     """List the runs in the store."""
+    store = _store(store_path, readonly=True)
     try:
-        store = open_store(store_path, catalog=_catalog())
+        click.echo(format_table(store.table("runs")))
     except StoreError as exc:
-        _fail(str(exc))
-    click.echo(format_table(store.table("runs")))
+        _fail(str(exc), _code(exc))
 
 
 @main.command()
@@ -463,7 +526,9 @@ def fsck(store_path: str, rebuild: bool, yes: bool) -> None:
         report = store_fsck.rebuild(store_path, yes, catalog) if rebuild else store_fsck.check(store_path, yes,
                                                                                               catalog)
     except StoreError as exc:
-        _fail(str(exc), 1 if isinstance(exc, DiskFull) else 2)
+        _fail(str(exc), _code(exc))
+    except OSError as exc:  # a folder it may not read
+        _fail(f"--store {store_path}: {exc.strerror or exc}{f' ({exc.filename})' if exc.filename else ''}")
     click.echo(report.text())
     sys.exit(0 if report.clean else 1)
 

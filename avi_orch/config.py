@@ -12,11 +12,22 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
+from pathlib import Path
 from typing import Any
 
 INT64_MAX = 2**63 - 1
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")  # a task or run name is also a folder name
+# Task texts are checked before tomllib sees them, which can take minutes and gigabytes over a hostile file.
+# A size cap bounds its work (the shipped tasks are under 3 KiB) ...
+MAX_TASK_BYTES = 256 * 1024
+# ... but not alone: tomllib is quadratic in the parts of one dotted key (a.a.a...: 80 KB, 40,000 parts, 28 s
+# and 6.4 GB). A task's keys are a few levels deep (env.layout.rows), so 64 parts is plenty.
+MAX_KEY_PARTS = 64
+_DOTTED = re.compile(r"(?<![A-Za-z0-9_-])(?:(?:[A-Za-z0-9_-]++|\"[^\"\n]*+\"|'[^'\n]*+')[ \t]*+\.[ \t]*+)"
+                     rf"{{{MAX_KEY_PARTS}}}")  # possessive, and only from a key's start: linear in the text
+GIB = 2**30
 
 
 class ConfigError(ValueError):
@@ -36,7 +47,9 @@ def _range_text(meta: dict[str, Any]) -> str:
     bounds = {op: meta.get(key) for op, key in ((">", "gt"), (">=", "ge"), ("<", "lt"), ("<=", "le"))}
     if bounds == {">": 0, ">=": None, "<": None, "<=": None}:
         return "positive"
-    return " and ".join(f"{op} {value:g}" for op, value in bounds.items() if value is not None)
+    # whole bounds as written (1000000, not 1e+06): the limit is what the message must say plainly
+    return " and ".join(f"{op} {value if isinstance(value, int) else format(value, 'g')}"
+                        for op, value in bounds.items() if value is not None)
 
 
 def _type_name(default: Any) -> str:
@@ -71,11 +84,14 @@ def check_number(value: Any, where: str, meta: dict[str, Any], whole: bool) -> f
         raise ConfigError(f"{where}: must be a finite number (got {value!r})")
     if isinstance(value, int) and abs(value) > INT64_MAX:
         raise ConfigError(f"{where}: {value} is too large; use a value below 2**63")
-    bad = ((meta.get("gt") is not None and not value > meta["gt"])
-           or (meta.get("ge") is not None and not value >= meta["ge"])
-           or (meta.get("lt") is not None and not value < meta["lt"])
-           or (meta.get("le") is not None and not value <= meta["le"]))
-    if bad:
+    low = ((meta.get("gt") is not None and not value > meta["gt"])
+           or (meta.get("ge") is not None and not value >= meta["ge"]))
+    high = ((meta.get("lt") is not None and not value < meta["lt"])
+            or (meta.get("le") is not None and not value <= meta["le"]))
+    # a count below 1: "must be positive", as before counts had upper bounds (a sanity cap, beside the point here)
+    if low and whole and meta.get("gt") == 0 and meta.get("ge") is None:
+        raise ConfigError(f"{where}: must be positive (got {value!r})")
+    if low or high:  # the whole range, so that a value above it reads the limit
         raise ConfigError(f"{where}: must be {_range_text(meta)} (got {value!r})")
     return value
 
@@ -158,6 +174,72 @@ def docs_table(cls: type, prefix: str = "") -> str:
                    str(list(f.default)) if isinstance(f.default, tuple) else repr(f.default))
         lines.append(f"| `{prefix}{f.name}` | {kind} | `{default}` | {meta['doc']} |")
     return "\n".join(lines)
+
+
+def check_task_size(nbytes: int, where: str, more: bool = False) -> None:
+    """``ConfigError`` for a task text of more than ``MAX_TASK_BYTES`` (``where``: the file or ``--set``;
+    ``more``: ``nbytes`` is only what was read of a stream, whose size is unknown)."""
+    if nbytes > MAX_TASK_BYTES:
+        size = f"more than {MAX_TASK_BYTES:,}" if more else f"{nbytes:,}"
+        raise ConfigError(f"{where}: the task is {size} bytes; a task file may have at most {MAX_TASK_BYTES:,} "
+                          f"bytes ({MAX_TASK_BYTES // 1024} KiB), shorten it")
+
+
+def check_task_text(text: str, where: str) -> None:
+    """``ConfigError`` for a task text that TOML would take too long to parse: too big, or with a dotted key
+    of more than ``MAX_KEY_PARTS`` parts (``where``: the file or ``--set``). Run before ``tomllib``."""
+    check_task_size(len(text.encode("utf-8", "surrogatepass")), where)
+    deep = _DOTTED.search(text)
+    if deep:
+        line = text.count("\n", 0, deep.start()) + 1
+        raise ConfigError(f"{where}: line {line}: a dotted key of more than {MAX_KEY_PARTS} parts "
+                          f"({shown(deep.group(), 30)}); task keys are a few levels deep, e.g. env.layout.rows")
+
+
+@dataclasses.dataclass(frozen=True)
+class Need:
+    """One big allocation a job makes: its size, and the setting that drives it (and its value)."""
+
+    nbytes: float
+    field: str
+    value: Any
+
+
+def need(nbytes: float, *factors: tuple[str, Any, float]) -> Need:
+    """A ``Need`` of ``nbytes`` named after the factor furthest above its default; each factor is
+    ``(field, value, value / default)``, so the message names the setting that was made absurd."""
+    name, value, _ = max(factors, key=lambda f: f[2])
+    return Need(float(nbytes), name, value)
+
+
+def factor(obj: Any, name: str, prefix: str) -> tuple[str, Any, float]:
+    """``(field, value, value / default)`` of the numeric setting ``name`` of the dataclass ``obj``."""
+    value = getattr(obj, name)
+    default = next(f.default for f in dataclasses.fields(obj) if f.name == name)
+    return f"{prefix}{name}", value, value / default
+
+
+def machine_memory() -> int:
+    """Bytes of memory of this machine: physical memory, or a lower cgroup (container) limit."""
+    total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+    except OSError:
+        return total
+    return min(total, int(limit)) if limit.isdigit() else total
+
+
+def check_memory(jobs: dict[str, list[Need]], limit: int) -> None:
+    """``ConfigError`` when a job's big allocations (``jobs``: "a train job" -> its needs) add up to more
+    than ``limit`` bytes, naming the setting behind the biggest one: such a job would die mid-run with
+    a MemoryError or be killed, after the run has started and written to the store."""
+    for kind, needs in jobs.items():
+        total = sum(n.nbytes for n in needs)
+        if needs and total > limit:
+            top = max(needs, key=lambda n: n.nbytes)
+            raise ConfigError(f"{top.field}: {kind} would allocate about {total / GIB:,.1f} GiB, more than "
+                              f"this machine's {limit / GIB:,.1f} GiB of memory (got {shown(top.value)}); "
+                              "use a smaller value")
 
 
 def shown(value: Any, limit: int = 60) -> str:

@@ -110,6 +110,15 @@ class RegionSet:
             return self.sample_uniform(region, n, rng)
         return self.sample_centre(region, n, rng)
 
+    def first_flat(self) -> tuple[int, int] | None:
+        """(region, dimension) of the first region with no extent (high <= low) on a dimension, or None.
+        Such a box has no interior: a point or a line the agent steps over, so its options never succeed."""
+        for i, r in enumerate(self.regions):
+            for d, (lo, hi) in enumerate(zip(r.low, r.high, strict=True)):
+                if not hi > lo:
+                    return i, d
+        return None
+
     def interiors_overlap(self) -> tuple[str, str] | None:
         """The first pair of regions whose interiors intersect (touching borders is allowed)."""
         for i in range(len(self)):

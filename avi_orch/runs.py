@@ -28,6 +28,7 @@ from avi_orch.regions import reachable
 from avi_orch.scheduler import InlineExecutor, JobFailed, Scheduler, connect_dask, default_workers, process_pool
 from avi_orch.stages import STAGES
 from avi_orch.store import DiskFull, Store, StoreError, is_disk_full
+from avi_orch.store.catalog import catalog_json
 from avi_orch.store.locks import file_lock, store_lock
 from avi_orch.store.payloads import NO_SPACE
 from avi_orch.task import WHOLE_TASK, Task, TaskError, apply_overrides, parse_task, task_from_dict
@@ -221,7 +222,8 @@ def run_status(store: Store, run: str) -> str:
         task = parse_task(info["task"], f"{run}/task.toml")
     except TaskError as exc:
         raise RunError(f"run {run!r}: its stored task no longer parses ({exc})") from None
-    origin = json.loads(info["options_from"]) if info["options_from"] else {}
+    origin = catalog_json(info["options_from"], f"run {run}'s options_from", store.location) \
+        if info["options_from"] else {}
     # a transfer with R-AVI is one estimate, plan and evaluate job; otherwise full rounds
     expected = 3 if origin.get("algorithm") == "r-avi" else expected_jobs(task)
     rounds = 1 if origin.get("algorithm") == "r-avi" else task.avi.rounds
@@ -232,7 +234,10 @@ def run_status(store: Store, run: str) -> str:
     done_keys = {k for k in stage_refs.key if (ref := store.ref(k)) is not None and store.intact(ref)}
     stale = [k for k in done_keys if _made_by_other_code(store, k)]
     running_file = store.run_dir(run) / "running.json"
-    running = json.loads(running_file.read_text()) if running_file.exists() and info["status"] == "running" else []
+    try:  # written whole by the live run; unreadable only if damaged, and then it shows nothing running
+        running = json.loads(running_file.read_text()) if running_file.exists() and info["status"] == "running" else []
+    except (OSError, ValueError):
+        running = []
     failed = jobs[jobs.status == "failed"]
     lines = [
         f"run {run}: task {info['task_name']}, seed {info['seed']}, status {info['status']}",

@@ -19,6 +19,7 @@ import hashlib
 import json
 import logging
 import multiprocessing as mp
+import multiprocessing.connection
 import os
 import re
 import shutil
@@ -121,6 +122,68 @@ def terminate_workers(executor: Executor | None) -> None:
         proc.terminate()
     for proc in list(processes.values()):
         proc.join(timeout=5)
+
+
+WORKER_SUFFIX = ".worker"  # progress/<key>.worker: which pool worker runs the job (pid, attempt, since)
+
+
+def worker_file(spec: JobSpec) -> Path:
+    return spec.progress_file.with_suffix(WORKER_SUFFIX)
+
+
+def _tracked(fn: Callable[..., JobResult], spec: JobSpec, *args: Any) -> JobResult:
+    """A job in a pool worker: say which process runs it, then run it. A future says nothing of the
+    worker it runs in, so this file is how the coordinator tells, when a worker dies and breaks the
+    pool, which job died with it. A worker that dies leaves it; one that finishes removes it."""
+    path = worker_file(spec)
+    with contextlib.suppress(OSError):  # a folder it cannot write: the job runs, unattributed
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"pid": os.getpid(), "attempt": spec.attempt, "since": time.time()}))
+    try:
+        return fn(spec, *args)
+    finally:
+        with contextlib.suppress(OSError):
+            path.unlink(missing_ok=True)
+
+
+def _broke(fut: Future) -> bool:
+    return fut.done() and not fut.cancelled() and isinstance(fut.exception(), BrokenProcessPool)
+
+
+class _Deaths:
+    """Which workers of a process pool were dead when it broke: the ones that broke it.
+
+    A done-callback on each of its futures. The pool's own thread fails every future in flight with
+    ``BrokenProcessPool`` and only then terminates the other workers (CPython's ``terminate_broken``),
+    so the first such callback, run in that thread, sees only the workers that died on their own: those
+    whose sentinel is ready, as the pool itself saw them (a dying process closes it before it can be
+    reaped, so ``is_alive()`` may still say yes). Afterwards every worker is dead (the pool killed the
+    rest), which is why a callback run later in the scheduler's thread (a future that broke before its
+    callback was added) takes nothing."""
+
+    def __init__(self, pool: Executor) -> None:
+        self.pool, self.scheduler_thread = pool, threading.get_ident()
+        self.dead: set[int] | None = None  # None: not seen
+
+    def __call__(self, fut: Future) -> None:
+        if self.dead is not None or threading.get_ident() == self.scheduler_thread or not _broke(fut):
+            return
+        processes = list((getattr(self.pool, "_processes", None) or {}).items())
+        try:
+            ended = set(mp.connection.wait([proc.sentinel for _, proc in processes], timeout=0))
+        except (OSError, ValueError):  # a process object already closed: say nothing rather than guess
+            return
+        self.dead = {pid for pid, proc in processes if proc.sentinel in ended}
+
+
+def _how(exitcode: int | None) -> str:
+    """How a worker process ended, for the job log (``killed by SIGKILL``, ``exit status 1``)."""
+    if exitcode is None:
+        return "exit status unknown"
+    if exitcode < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-exitcode).name}"
+    return f"exit status {exitcode}"
 
 
 DASK_PROTOCOLS = ("tcp", "tls", "ws", "wss", "ucx", "inproc")
@@ -423,6 +486,7 @@ class Scheduler:
         # its workers: none waits for the coordinator, and a job that becomes ready (a round's estimate)
         # overtakes the queued jobs of a later round instead of waiting behind them.
         self.slots = slots
+        self._deaths: _Deaths | None = None  # the current process pool's dead workers, once it broke
 
     def wall(self) -> float:
         return time.time() - self.t0
@@ -451,14 +515,15 @@ class Scheduler:
         self.state_file.unlink(missing_ok=True)
 
     def _record(self, spec: JobSpec, result: JobResult | None, status: str, error: str = "",
-                start: float | None = None) -> None:
+                start: float | None = None, pid: int | None = None) -> None:
+        """One row of the job log (``pid``: the worker's, when there is no result to say it)."""
         start = result.start if result else (start or time.time())
         end = result.end if result else time.time()
         self.store.log_job(self.run, {
             "run": self.run, "key": spec.key, "kind": spec.kind, "edge": spec.edge, "round": spec.round,
             "status": status, "attempt": spec.attempt, "start": start, "end": end, "seconds": end - start,
             "samples": int(result.meta.get("samples", 0)) if result and status == "done" else 0,
-            "worker_pid": result.pid if result else -1, "error": error[-4000:],
+            "worker_pid": result.pid if result else -1 if pid is None else pid, "error": error[-4000:],
         })
 
     def _commit(self, spec: JobSpec, result: JobResult) -> None:
@@ -488,7 +553,8 @@ class Scheduler:
 
     def _write_state(self, futures: dict[Future, JobSpec], started: dict[str, float]) -> None:
         state = [{"key": sp.key, "kind": sp.kind, "edge": sp.edge, "round": sp.round, "attempt": sp.attempt,
-                  "since": started.get(sp.key)} for sp in futures.values()]
+                  "since": started.get(sp.key), "pid": (self._worker(sp) or {}).get("pid")}
+                 for sp in futures.values()]
         tmp = self.state_file.with_suffix(".tmp")
         try:
             tmp.write_text(json.dumps(state))
@@ -552,13 +618,13 @@ class Scheduler:
                     if late:
                         self._restart_pool(late, futures, started, f"timed out after {self.job_timeout:g} s")
                     continue
+                if any(map(_broke, done)):  # a worker died: the pool fails every job in flight
+                    self._pool_broke(futures, started)
+                    done = {f for f in done if f in futures}  # the results that came before it: kept
                 for fut in done:
                     spec = futures.pop(fut)
                     try:
                         result = fut.result()
-                    except BrokenProcessPool:
-                        self._restart_pool([spec], futures, started, "worker process died (BrokenProcessPool)")
-                        break
                     except Exception as exc:  # e.g. a Dask worker lost with the job (KilledWorker)
                         started.pop(spec.key, None)
                         self._record(spec, None, "failed", f"{type(exc).__name__}: {exc}")
@@ -584,7 +650,8 @@ class Scheduler:
                 if result is not None and not self._unverified(result):  # done before the interrupt: keep it
                     self._commit(spec, result)
                 else:
-                    self._record(spec, None, "interrupted", "interrupted by the user", started.get(spec.key))
+                    self._record(spec, None, "interrupted", "interrupted by the user", started.get(spec.key),
+                                 (self._worker(spec) or {}).get("pid"))
             raise
         return [outcomes[s.key] for s in order]
 
@@ -617,10 +684,29 @@ class Scheduler:
         return next((bad for ref in (*result.companions, result.ref) if (bad := self.store.written(ref))), "")
 
     def _submit(self, spec: JobSpec, futures: dict[Future, JobSpec]) -> None:
-        if self.store.objects.remote:  # workers fetch the inputs, run in a local scratch, upload the outputs
-            futures[self._executor().submit(execute_staged, spec, self.store.objects.url)] = spec
-        else:
-            futures[self._executor().submit(execute, spec)] = spec
+        executor = self._executor()
+        # workers of a remote store fetch the inputs, run in a local scratch, upload the outputs
+        args: tuple[Any, ...] = (execute_staged, spec, self.store.objects.url) if self.store.objects.remote else (
+            execute, spec)
+        if not isinstance(executor, ProcessPoolExecutor):
+            futures[executor.submit(*args)] = spec
+            return
+        with contextlib.suppress(OSError):  # an earlier attempt's: what is there from now on is this one's
+            worker_file(spec).unlink(missing_ok=True)
+        if self._deaths is None or self._deaths.pool is not executor:
+            self._deaths = _Deaths(executor)
+        fut = executor.submit(_tracked, *args)
+        fut.add_done_callback(self._deaths)
+        futures[fut] = spec
+
+    def _worker(self, spec: JobSpec) -> dict[str, Any] | None:
+        """What the pool worker running this attempt of ``spec`` said of itself (pid, since), if it did."""
+        try:
+            said = json.loads(worker_file(spec).read_text())
+        except (OSError, ValueError):
+            return None
+        ok = isinstance(said, dict) and isinstance(said.get("pid"), int) and said.get("attempt") == spec.attempt
+        return said if ok else None
 
     def _event(self, what: str, outcome: Outcome, done: int, total: int) -> None:
         if self.on_event is not None:
@@ -634,8 +720,9 @@ class Scheduler:
 
     def _restart_pool(self, culprits: list[JobSpec], futures: dict[Future, JobSpec], started: dict[str, float],
                       error: str) -> None:
-        """A dead or stuck worker breaks the pool: rebuild it, retry the culprits, resubmit the rest. On
-        Dask only the culprits' tasks are stopped (their workers restarted); the rest run on."""
+        """Jobs past ``--job-timeout``: a pool worker cannot be stopped alone, so the pool is rebuilt, the
+        culprits retried and the rest resubmitted without using an attempt. On Dask only the culprits'
+        tasks are stopped (their workers restarted); the rest run on. (A dead worker: ``_pool_broke``.)"""
         if isinstance(self.executor, DaskExecutor):
             lost = [f for f, sp in futures.items() if sp in culprits]
             self.executor.abandon(lost)
@@ -647,17 +734,62 @@ class Scheduler:
                 self._record(spec, None, "failed", error, started.pop(spec.key, None))
                 self._retry(spec, error, futures)
             return
-        others = [sp for sp in futures.values() if sp not in culprits]
+        others = [sp for sp in futures.values() if all(sp is not c for c in culprits)]
         futures.clear()
+        self._stop_pool()
+        names = ", ".join(f"{c.kind} {c.edge}".strip() for c in culprits)
+        log.warning("%s: %s; rebuilding the process pool", names, error)
+        self._requeue([(c, (self._worker(c) or {}).get("pid")) for c in culprits], others, futures, started, error,
+                      f"interrupted: the process pool was rebuilt ({names}: {error}); requeued without using an "
+                      "attempt")
+
+    def _stop_pool(self) -> None:
+        """End the process pool and reap its workers (their exit codes are then known)."""
         terminate_workers(self.executor)
         if self.executor is not None:
             self.executor.shutdown(wait=True, cancel_futures=True)
             self.executor = None
-        log.warning("%s: %s; rebuilding the process pool", ", ".join(f"{c.kind} {c.edge}".strip() for c in culprits),
-                    error)
-        for spec in culprits:
-            self._record(spec, None, "failed", error, started.pop(spec.key, None))
+
+    def _pool_broke(self, futures: dict[Future, JobSpec], started: dict[str, float]) -> None:
+        """A worker process died, and the pool failed every job in flight (``BrokenProcessPool``): charge
+        an attempt to the job that ran in the dead worker only, known by the pid it reported (``_tracked``);
+        the others are interrupted and requeued without using one. When the dead worker ran no job that
+        said so (it died between jobs, or before the job began), none is charged: never a wrong one."""
+        processes = dict(getattr(self.executor, "_processes", None) or {})  # pid -> process; shutdown drops it
+        deaths = self._deaths.dead if self._deaths is not None and self._deaths.pool is self.executor else None
+        self._stop_pool()  # joins the pool's thread, which fails the futures one by one: now all are settled
+        broken = {f: futures.pop(f) for f in list(futures) if not f.done() or _broke(f)}
+        if deaths is None:  # no callback saw the break: the workers the pool did not end itself (SIGTERM)
+            deaths = {pid for pid, proc in processes.items() if proc.exitcode not in (None, -signal.SIGTERM)}
+        ran = {id(spec): (self._worker(spec) or {}).get("pid") for spec in broken.values()}
+        culprits = [(spec, ran[id(spec)]) for spec in broken.values() if ran[id(spec)] in deaths]
+        others = [spec for spec in broken.values() if ran[id(spec)] not in deaths]
+        how = ", ".join(f"worker process {pid} {_how(processes[pid].exitcode if pid in processes else None)}"
+                        for pid in sorted(deaths)) or "a worker process died"
+        error = f"{how} (BrokenProcessPool)"
+        if culprits:
+            names = ", ".join(f"{c.kind} {c.edge}".strip() for c, _ in culprits)
+            log.warning("%s: %s; rebuilding the process pool (%d other jobs requeued without using an attempt)",
+                        names, error, len(others))
+            why = f"interrupted: {how} running {names} (BrokenProcessPool); requeued without using an attempt"
+        else:
+            log.warning("%s, running no job known by name; rebuilding the process pool (%d jobs requeued without "
+                        "using an attempt)", error, len(others))
+            why = (f"interrupted: {how} (BrokenProcessPool), and which job it ran is not known; requeued without "
+                   "using an attempt")
+        self._requeue(culprits, others, futures, started, error, why)
+
+    def _requeue(self, charged: list[tuple[JobSpec, int | None]], others: list[JobSpec],
+                 futures: dict[Future, JobSpec], started: dict[str, float], error: str, why: str) -> None:
+        """After the pool was rebuilt: retry the ``charged`` jobs (with the pid each died in) as failed
+        attempts, and resubmit the ``others`` as they were; those that had begun get an interrupted row."""
+        for spec in others:
+            since = started.pop(spec.key, None)
+            said = self._worker(spec)
+            if said is not None:  # it had begun in a worker (a future handed to the pool may still be queued)
+                self._record(spec, None, "interrupted", why, said.get("since") or since, said["pid"])
+        for spec, pid in charged:
+            self._record(spec, None, "failed", error, started.pop(spec.key, None), pid)
             self._retry(spec, error, futures)
         for spec in others:
-            started.pop(spec.key, None)
             self._submit(spec, futures)

@@ -59,8 +59,9 @@ class ResultStore(Store):
         return table(self, name, run)
 
 
-def open_store(path: str | Path = "artifacts", create: bool = False, catalog: str | Path | None = None) -> ResultStore:
+def open_store(path: str | Path = "artifacts", create: bool = False, catalog: str | Path | None = None,
+               readonly: bool = False) -> ResultStore:
     """Open an existing store (``create=True`` makes a new one): a folder, or a URL such as
     ``s3://bucket/prefix`` whose catalog is kept in the local folder ``catalog`` (default: one per URL in
-    the user's cache)."""
-    return ResultStore(path, create=create, catalog=catalog)
+    the user's cache). ``readonly``: write nothing (a read-only folder or mount can be read)."""
+    return ResultStore(path, create=create, catalog=catalog, readonly=readonly)

@@ -20,8 +20,26 @@ from typing import Any
 import tomli_w
 
 from avi_orch.baselines.specs import spec_of
-from avi_orch.config import ConfigError, as_table, build, check_keys, check_name, check_number, setting
+from avi_orch.config import (
+    MAX_TASK_BYTES,
+    ConfigError,
+    Need,
+    as_table,
+    build,
+    check_keys,
+    check_memory,
+    check_name,
+    check_number,
+    check_task_size,
+    check_task_text,
+    factor,
+    machine_memory,
+    need,
+    setting,
+    shown,
+)
 from avi_orch.families import FAMILIES
+from avi_orch.families.base import Spaces
 from avi_orch.learners import LEARNERS
 from avi_orch.regions import Edges, RegionSet, reachable
 
@@ -30,26 +48,34 @@ ALGORITHMS = ("a-avi", "r-avi", "flat", "spectrl", "hiro")
 WHOLE_TASK = ("flat", "spectrl", "hiro")  # baselines with one policy for the whole task (baselines.flat's graph)
 OWN_LEARNER = {"spectrl": "spectrl", "hiro": "hiro"}  # baselines that are not options: their learner is theirs
 TOP_LEVEL = {"name", "seed", "algorithm", "env", "regions", "edges", "learner", "avi", "ravi", "evaluation"}
+# Upper bounds, far above any sane setting, so that a slip (1e12 sweeps, 1e9 rounds) is refused by name instead
+# of a plan job that never ends or a coordinator that runs out of memory; the memory estimate checks the rest.
+MAX_ROUNDS = 10_000
+MAX_ROLLOUTS = 1_000_000
+MAX_SWEEPS = 100_000
+MAX_BOUND_SAMPLES = 10_000
 
 
 @dataclass(frozen=True)
 class AVIConfig:
-    rounds: int = setting(30, "A-AVI rounds.", gt=0)
+    # le: the coordinator keeps per-round structures (pipelined: for every round at once)
+    rounds: int = setting(30, "A-AVI rounds.", gt=0, le=MAX_ROUNDS)
     alternation: bool = setting(True, "Walk the plan to re-estimate the start distributions D (false: the "
                                       "ablation, §4.7).")
     start_sampling: str = setting("centre", "Start states of a region while its D is empty: the 1×1 square at "
                                             "its centre, or uniform over non-initial regions (the ablation).",
                                   choices=("centre", "uniform"))
-    collect_rollouts: int = setting(200, "Plan-walk rollouts per plan edge per round.", gt=0)
+    collect_rollouts: int = setting(200, "Plan-walk rollouts per plan edge per round.", gt=0, le=MAX_ROLLOUTS)
     estimate_rollouts: int = setting(50, "Rollouts per option for R, and again for P (separate, as the code).",
-                                     gt=0)
+                                     gt=0, le=MAX_ROLLOUTS)
     shared_estimate_rollouts: bool = setting(False, "Estimate R and P from the same `estimate_rollouts` "
                                                     "rollouts (half the estimation samples; the code draws "
                                                     "two sets).")
     stop_success: float = setting(0.0, "Adaptive budgets: an option ends its round once the success of its last "
                                         "`stop_window` training rollouts (and of its last estimation) is at least "
                                         "this; 0: never (the paper).", ge=0, le=1)
-    stop_window: int = setting(100, "Training rollouts (ARS) or episodes (TD3) the stop rule looks back over.", gt=0)
+    stop_window: int = setting(100, "Training rollouts (ARS) or episodes (TD3) the stop rule looks back over.", gt=0,
+                               le=MAX_ROLLOUTS)
     reallocate: bool = setting(True, "With `stop_success`: the budget options leave unused goes to options still "
                                      "learning next round, those on the plan first (at most one budget extra each).")
     reallocate_order: str = setting("plan", "With `reallocate`: which of the plan's options still learning get the "
@@ -59,13 +85,14 @@ class AVIConfig:
     train_chunks: int = setting(1, "Split each option's round of training into this many chained jobs, each with "
                                    "its share of the budget, so that a worker freed by one edge takes up the next "
                                    "piece of another (more edges than workers keep every core busy); 1: one job "
-                                   "(the paper).", gt=0, le=1000)
+                                   "(the paper); at most the learner's budget (`iterations`, `steps`).",
+                         gt=0, le=1000)
     pipelined: bool = setting(False, "Run the rounds as one job graph without a barrier: an edge's round i+1 "
                                      "starts once its round i is trained, from the D that round i-1's collect "
                                      "made, so the estimate, plan, collect and evaluation of round i run beside "
                                      "round i+1's training; false: every round waits for the previous one's "
                                      "collect (the paper).")
-    vi_sweeps: int = setting(500, "Value-iteration sweeps.", gt=0)
+    vi_sweeps: int = setting(500, "Value-iteration sweeps.", gt=0, le=MAX_SWEEPS)
     vi_tolerance: float = setting(0.0, "Stop value iteration when the sup-norm change is below this "
                                        "(0: always `vi_sweeps`, as the code).", ge=0)
     v_min: float = setting(-1.0, "Lower clip of every region's value in value iteration (values start at 0).")
@@ -73,9 +100,10 @@ class AVIConfig:
 
 @dataclass(frozen=True)
 class RAVIConfig:
-    bound_states: int = setting(10, "Start states sampled from D per option (§5.1).", gt=0)
-    bound_rollouts: int = setting(10, "Rollouts per start state, for R and again for P.", gt=0)
-    vi_sweeps: int = setting(500, "Robust value-iteration sweeps.", gt=0)
+    bound_states: int = setting(10, "Start states sampled from D per option (§5.1).", gt=0, le=MAX_BOUND_SAMPLES)
+    bound_rollouts: int = setting(10, "Rollouts per start state, for R and again for P.", gt=0,
+                                  le=MAX_BOUND_SAMPLES)
+    vi_sweeps: int = setting(500, "Robust value-iteration sweeps.", gt=0, le=MAX_SWEEPS)
     vi_tolerance: float = setting(1e-10, "Sup-norm change of V_low and V_up that ends robust value iteration.",
                                   ge=0)
     v_min: float = setting(-1.0, "Lower clip of V_low and V_up in robust value iteration (they start at 0).")
@@ -83,7 +111,8 @@ class RAVIConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    episodes: int = setting(500, "Final-task episodes per evaluation (own seeded stream, not counted).", gt=0)
+    episodes: int = setting(500, "Final-task episodes per evaluation (own seeded stream, not counted).", gt=0,
+                            le=MAX_ROLLOUTS)
 
 
 @dataclass
@@ -156,6 +185,12 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
         raise TaskError(f"ravi: {kind} tasks do not support R-AVI; remove the [ravi] table")
     section = family.parse(raw)
     regions, edges = section.regions, section.edges
+    flat = regions.first_flat()
+    if flat is not None:  # any family's regions, the goal included: a box with no interior is never entered
+        region = regions.regions[flat[0]]
+        raise TaskError(f"regions: {region.name} has no extent on dimension {region.dims[flat[1]]} (low "
+                        f"{region.low[flat[1]]:g}, high {region.high[flat[1]]:g}); a region needs high > low on "
+                        "every dimension")
     if edges[regions.goal]:
         bad = regions.names[edges[regions.goal][0]]
         raise TaskError(f"edges: the goal region {regions.names[regions.goal]} has an out-edge (to {bad}); "
@@ -179,15 +214,80 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
     if learner_kind == "spectrl":  # the reference's spec of a built-in layout, made explicit (job identity)
         learner = replace(learner, spec=spec_of(learner.spec, section.built_in))
     avi = build(AVIConfig, raw.get("avi", {}), "avi.")
-    return Task(name=name, seed=seed, algorithm=algorithm, family=kind, env=section.env, regions=regions,
+    budget = getattr(LEARNERS.get(learner_kind), "budget", "")
+    total, every = getattr(learner, budget, None), getattr(learner, "train_every", 1)
+    if algorithm not in WHOLE_TASK and isinstance(total, int) and avi.train_chunks > total // every:
+        # a chunk's share of the round's budget would be 0 (or, for TD3, fewer steps than one train step
+        # needs: each chunk counts its steps from 0): jobs that train nothing, by the thousand
+        most = f"learner.{budget} ({total})" if every == 1 else \
+            f"learner.{budget} / learner.train_every ({total // every})"
+        raise TaskError(f"avi.train_chunks: must be <= {most} (got {avi.train_chunks}); each chunk trains a share "
+                        f"of the round's {budget}")
+    if text is None:  # a document built from data (sweeps, --set) is stored as this text and parsed again on resume
+        text = tomli_w.dumps(raw)
+        check_task_size(len(text.encode("utf-8", "surrogatepass")), origin)
+    task = Task(name=name, seed=seed, algorithm=algorithm, family=kind, env=section.env, regions=regions,
                 edges=edges, horizon=section.horizon, option_horizon=section.option_horizon, gamma=section.gamma,
                 learner_kind=learner_kind, learner=learner,
                 avi=avi, ravi=build(RAVIConfig, raw.get("ravi", {}), "ravi."),
                 evaluation=build(EvalConfig, raw.get("evaluation", {}), "evaluation."), document=raw,
-                source_text=tomli_w.dumps(raw) if text is None else text)
+                source_text=text)
+    spaces = family.spaces(section)
+    if algorithm == "flat":  # its one option runs the whole final task (baselines.flat)
+        spaces = replace(spaces, option_horizon=section.horizon)
+    check_memory(job_memory(task, spaces), memory_limit())
+    return task
+
+
+def memory_limit() -> int:
+    """The most memory one job may need: this machine's (a function, so that tests can lower it)."""
+    return machine_memory()
+
+
+# The coordinator's bookkeeping in a pipelined run, made for every round at once (graph.AAVI._run_pipelined):
+# per train job, its key in ``chunk_of``; per option and round, its slot in ``trained`` and its merged meta.
+BYTES_PER_TRAIN_JOB = 250
+BYTES_PER_OPTION_ROUND = 700
+
+
+def job_memory(task: Task, spaces: Spaces) -> dict[str, list[Need]]:
+    """Estimated big allocations of each kind of job the task makes ("a train job" -> its needs, in bytes),
+    from the settings alone: the learner's own (its config's ``memory``), the rollout batches of the
+    estimate, collect and evaluate jobs, the start distribution D at its final size (every round's plan
+    walk adds to it), the ADP, and the coordinator's per-round state. Deliberately on the high side:
+    an estimate above the machine's memory is a task whose jobs would die mid-run."""
+    learner, avi, ravi = task.learner, task.avi, task.ravi
+    jobs: dict[str, list[Need]] = {"a train job": learner.memory(spaces) if hasattr(learner, "memory") else []}
+    width = sum(getattr(learner, "hidden", ()))
+    episode = 8 * (4 * spaces.state + 2 * spaces.obs + 2 * spaces.act + 8 + 2 * width)  # a batch's arrays, a row
+    episodes = factor(task.evaluation, "episodes", "evaluation.")
+    jobs["an evaluate job"] = [need(task.evaluation.episodes * episode, episodes)]
+    if task.algorithm in WHOLE_TASK:
+        return jobs
+    options, k = sum(map(len, task.edges)), len(task.regions) + 1
+    # P (options × regions + 1) as the planner holds it and as its long table; R-AVI's bounds hold two of each
+    adp = Need((4 if task.algorithm == "r-avi" else 3) * options * k * 8, "edges", f"{options} options, {k} regions")
+    jobs["a plan job"] = [adp]
+    n = 2 * ravi.bound_states * ravi.bound_rollouts if task.algorithm == "r-avi" else 2 * avi.estimate_rollouts
+    rollouts = need(n * episode, factor(avi, "estimate_rollouts", "avi."), factor(ravi, "bound_states", "ravi."),
+                    factor(ravi, "bound_rollouts", "ravi."))
+    jobs["an estimate job"] = [rollouts, adp]
+    if avi.alternation:  # D: each round's plan walk adds at most collect_rollouts states per region it visits
+        rows = avi.rounds * avi.collect_rollouts * min(k - 2, options)
+        d = need(2 * rows * (spaces.state + 2) * 8, factor(avi, "collect_rollouts", "avi."),
+                 factor(avi, "rounds", "avi."))
+        jobs["a train job"].append(d)  # it samples its start states from D
+        jobs["an estimate job"].append(d)
+        jobs["a collect job"] = [need(avi.collect_rollouts * episode, factor(avi, "collect_rollouts", "avi.")), d]
+    if avi.pipelined:  # every round's lists and dicts exist from the start
+        per_round = options * (avi.train_chunks * BYTES_PER_TRAIN_JOB + BYTES_PER_OPTION_ROUND)
+        jobs["the run's coordinator"] = [need(avi.rounds * per_round, factor(avi, "rounds", "avi."),
+                                              factor(avi, "train_chunks", "avi."))]
+    return jobs
 
 
 def parse_task(text: str, origin: str = "<task>") -> Task:
+    check_task_text(text, origin)  # before tomllib, which is quadratic in a long dotted key
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -200,7 +300,12 @@ def parse_task(text: str, origin: str = "<task>") -> Task:
 def load_task(path: str | Path) -> Task:
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as f:
+            body = f.read(MAX_TASK_BYTES + 1)  # no more: a huge file (or /dev/zero) is refused unread
+            if len(body) > MAX_TASK_BYTES:  # a file's size is its stat's; a stream's is unknown
+                regular = path.is_file()
+                check_task_size(max(path.stat().st_size, len(body)) if regular else len(body), str(path), not regular)
+        text = body.decode("utf-8")
     except UnicodeDecodeError:
         raise TaskError(f"{path}: the task file is not UTF-8 text") from None
     except OSError as exc:
@@ -215,6 +320,7 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
         if "=" not in item:
             raise TaskError(f"--set {item!r}: write it as section.key=value, e.g. learner.iterations=100")
         path, value_text = item.split("=", 1)
+        check_task_text(item, f"--set {shown(item, 40)}")  # its value is parsed as TOML too
         try:
             value = tomllib.loads(f"v = {value_text}")["v"]
         except tomllib.TOMLDecodeError:
@@ -229,5 +335,5 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
     return out
 
 
-__all__ = ["WHOLE_TASK", "AVIConfig", "EvalConfig", "RAVIConfig", "Task", "TaskError", "apply_overrides", "load_task",
-           "parse_task", "task_from_dict"]
+__all__ = ["WHOLE_TASK", "AVIConfig", "EvalConfig", "RAVIConfig", "Task", "TaskError", "apply_overrides", "job_memory",
+           "load_task", "memory_limit", "parse_task", "task_from_dict"]

@@ -200,7 +200,7 @@ def test_bad_dask_options_are_one_line_and_start_no_run(tmp_path):
                          text=True, timeout=120, env=env)
     line = one_line_error(out)
     assert f"--dask {address}: no Dask scheduler answers there" in line and "dask scheduler" in line
-    assert open_store(tmp_path / "s").table("runs").empty
+    assert not (tmp_path / "s").exists()  # the store it made for the run is undone (issue 27, case 20)
 
 
 def test_dask_task_keys_are_the_store_keys_and_attempts(cluster, tmp_path):

@@ -84,13 +84,18 @@ def test_catalog_paths_are_confined_to_the_store(finished, tmp_path):
     victim.write_text("not the store's")
     db = sqlite3.connect(store / "catalog.sqlite")
     key = db.execute("SELECT key FROM artifacts WHERE kind='plan' LIMIT 1").fetchone()[0]
-    db.execute("UPDATE artifacts SET path='../victim.txt' WHERE key=?", (key,))
-    db.execute("DELETE FROM refs WHERE key=?", (key,))  # an orphan: gc would delete it
+    # an orphan (no run's refs or files name it, so gc would delete it) whose row points outside the store
+    db.execute("INSERT INTO artifacts SELECT ?, kind, format, '../victim.txt', sha256, bytes, created, parents, "
+               "config, meta FROM artifacts WHERE key=?", ("f" * 32, key))
     db.commit()
     db.close()
     out = run_cli("gc", "--store", store, "--yes")
     assert victim.read_text() == "not the store's"  # neither deleted nor moved into quarantine
     assert "damaged" in one_line_error(out)
+    db = sqlite3.connect(store / "catalog.sqlite")  # and a row a run looks up, pointing outside the store
+    db.execute("UPDATE artifacts SET path='../victim.txt' WHERE key=?", (key,))
+    db.commit()
+    db.close()
     resumed = run_cli("run", TINY, "--store", store, "--name", "other")
     assert victim.exists() and "damaged" in one_line_error(resumed, 2)
 
@@ -98,7 +103,7 @@ def test_catalog_paths_are_confined_to_the_store(finished, tmp_path):
 def test_gc_is_refused_while_a_run_is_running(tmp_path):
     store = tmp_path / "s"
     # a first job that cannot end while the test runs, however slowly the machine starts the gc command
-    proc = subprocess.Popen(cli("run", slow_task(tmp_path, 10**7), "--store", store, "--name", "r"),
+    proc = subprocess.Popen(cli("run", slow_task(tmp_path, 10**6), "--store", store, "--name", "r"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         wait_for(lambda: (store / "runs" / "r" / "lock").exists() and (store / "runs" / "r" / "jobs").exists(), proc)

@@ -229,18 +229,24 @@ def test_a_job_that_keeps_failing_ends_the_run_with_its_name(tmp_path):
     assert "status failed" in run_cli("status", "r", "--store", tmp_path / "s").stdout
 
 
-def test_ars_checkpoint_resume_is_bit_identical(tmp_path, monkeypatch):
-    from avi_orch import stages
-    from avi_orch.learners.ars import ARS
+def ars_train_spec(root: Path, iterations: int = 30) -> JobSpec:
+    """A real ARS train job of the tiny task's first edge, checkpointed every 10 iterations, in ``root``."""
     from avi_orch.task import load_task
 
     task = load_task(TINY)
     config = {"problem": task.problem(), "seed": 0, "source": 0, "target": 1, "round": 1,
               "start_sampling": "centre",
-              "learner": {**task.learner.__dict__, "hidden": list(task.learner.hidden), "iterations": 30}}
-    spec = JobSpec("train", "ab" * 16, "ab" * 16, str(tmp_path), config, {"policy": None, "distribution": None},
+              "learner": {**task.learner.__dict__, "hidden": list(task.learner.hidden), "iterations": iterations}}
+    (root / "checkpoints").mkdir(exist_ok=True)
+    return JobSpec("train", "ab" * 16, "ab" * 16, str(root), config, {"policy": None, "distribution": None},
                    "rooms", "ars", checkpoint_every=10)
-    (tmp_path / "checkpoints").mkdir()
+
+
+def test_ars_checkpoint_resume_is_bit_identical(tmp_path, monkeypatch):
+    from avi_orch import stages
+    from avi_orch.learners.ars import ARS
+
+    spec = ars_train_spec(tmp_path)
     first = stages.execute(spec)
     uninterrupted, meta_a = read_payload(tmp_path, first.ref), first.meta
     stats_a = read_payload(tmp_path, first.companions[0])

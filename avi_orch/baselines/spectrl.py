@@ -58,12 +58,12 @@ import torch
 
 from avi_orch.baselines.episodes import Episodes
 from avi_orch.baselines.specs import parse_routes
-from avi_orch.config import setting
+from avi_orch.config import Need, factor, need, setting
 from avi_orch.families import rooms_kernels
-from avi_orch.families.base import Actor, Problem, TaskRollouts
-from avi_orch.learners.ars import NORMALISERS, ReferenceStats, RunningStats, ars_update
+from avi_orch.families.base import Actor, Problem, Spaces, TaskRollouts
+from avi_orch.learners.ars import MAX_DIRECTIONS, MAX_ITERATIONS, NORMALISERS, ReferenceStats, RunningStats, ars_update
 from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
-from avi_orch.learners.policy import MLPPolicy
+from avi_orch.learners.policy import MAX_LAYERS, MAX_WIDTH, MLPPolicy
 from avi_orch.learners.sampling import standard_normal
 
 
@@ -75,16 +75,17 @@ class SpectRLConfig:
     err: float = setting(1.0, "A goal is reached within this L∞ distance (the reference's 1: the door square).",
                          gt=0)
     iterations: int = setting(500, "ARS iterations per round (the reference: 50,000 in all on 9-Rooms, 80,000 "
-                                   "on 16-Rooms).", gt=0)
-    directions: int = setting(30, "Perturbation directions N per iteration (2N rollouts).", gt=0)
-    top: int = setting(8, "Best directions b used in the update (at most `directions`).", gt=0)
+                                   "on 16-Rooms).", gt=0, le=MAX_ITERATIONS)
+    directions: int = setting(30, "Perturbation directions N per iteration (2N rollouts).", gt=0, le=MAX_DIRECTIONS)
+    top: int = setting(8, "Best directions b used in the update (at most `directions`).", gt=0, le=MAX_DIRECTIONS)
     noise: float = setting(0.05, "Perturbation scale ν (the reference: 0.05 on 9-Rooms, 0.03 on 16-Rooms).", gt=0)
     step_size: float = setting(0.2, "Initial step size α (the reference: 0.2 on 9-Rooms, 0.1 on 16-Rooms).", gt=0)
     min_step_size: float = setting(0.05, "α halves, down to this, while the test success is above 80 %.", gt=0)
-    hidden: tuple[int, ...] = setting((30, 30), "Hidden layer widths of each monitor state's network.", gt=0)
+    hidden: tuple[int, ...] = setting((30, 30), "Hidden layer widths of each monitor state's network (at most 16 "
+                                                "layers).", gt=0, le=MAX_WIDTH)
     local_reward_bound: float = setting(7.0, "C of the shaped objective: the weight of each monitor level.", gt=0)
     test_rollouts: int = setting(10, "Rollouts of the current policy after each iteration (not counted): α's "
-                                     "schedule and the best policy.", gt=0)
+                                     "schedule and the best policy.", gt=0, le=MAX_DIRECTIONS)
     monitor: str = setting("choice", "How the monitor's transition is picked: by the policy's extra outputs "
                                      "(the reference), or always trying to move on first.",
                            choices=("choice", "greedy"))
@@ -93,15 +94,37 @@ class SpectRLConfig:
 
     def check(self) -> str | None:
         if self.top > self.directions:
-            return "top: must not exceed learner.directions"
+            return f"top: must not exceed learner.directions ({self.directions}) (got {self.top})"
         if self.min_step_size > self.step_size:
-            return "min_step_size: must not exceed learner.step_size"
+            return f"min_step_size: must not exceed learner.step_size ({self.step_size:g}) (got {self.min_step_size:g})"
+        if len(self.hidden) > MAX_LAYERS:
+            return f"hidden: at most {MAX_LAYERS} layers (got {len(self.hidden)})"
         if self.spec:
             try:
                 parse_routes(self.spec)
             except ValueError as exc:
                 return f"spec: {exc}"
         return None
+
+    def memory(self, spaces: Spaces) -> list[Need]:
+        """The big arrays of one train job (bytes): one network per monitor state, perturbed 2N times
+        (plus the test rollouts), and the visited inputs the normaliser reads (final-task episodes)."""
+        monitor = Monitor.from_routes(parse_routes(self.spec)) if self.spec else None
+        states, choices = (monitor.n_states, monitor.n_choices) if monitor else (1, 2)
+        n, t, moves = self.directions, self.test_rollouts, spaces.horizon + 1
+        d = network_size((spaces.obs + 1, *self.hidden, spaces.act + choices))
+        dirs = factor(self, "directions", "learner.")
+        hidden = ("learner.hidden", list(self.hidden), d / network_size((spaces.obs + 1, 30, 30, spaces.act + choices)))
+        spec = ("learner.spec", f"{states} monitor states", states / 8)
+        needs = [
+            # delta (N, M·D), thetas (2N + tests, M·D), the noise term twice; a batch's forward gathers its rows
+            need((5 * n + t) * states * d * 8 + (2 * n + t) * d * 8, dirs, hidden, spec),
+            need(self.iterations * len(TRACE) * 8, factor(self, "iterations", "learner.")),
+        ]
+        if self.normalization != "none":
+            needs.append(need(2 * 2 * n * moves * (spaces.obs + 1) * 8, dirs, ("env.horizon", spaces.horizon,
+                                                                               moves / 251)))
+        return needs
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,17 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from avi_orch.config import ConfigError, build, check_keys, setting, shown
-from avi_orch.envs.ant import ANT_EDGES, MAZES, AntBatch, ant_regions, sample_start
-from avi_orch.families.base import Actor, EdgeMDP, EnvSection, Family, OptionRollouts, Problem, TaskRollouts
+from avi_orch.envs.ant import ANT_EDGES, MAZES, AntBatch, ant_regions, observation_dim, sample_start
+from avi_orch.families.base import (
+    Actor,
+    EdgeMDP,
+    EnvSection,
+    Family,
+    OptionRollouts,
+    Problem,
+    Spaces,
+    TaskRollouts,
+)
 from avi_orch.families.rooms import MAX_HORIZON, explicit_edges
 from avi_orch.regions import NONE
 
@@ -190,6 +199,11 @@ class AntFamily(Family):
             raise ConfigError(f"edges.kind: unknown kind {shown(kind)} for an ant maze; "
                               "choose \"maze\" or \"explicit\"")
         return EnvSection(env, regions, edges, env.horizon, env.option_horizon, float(env.gamma), env.maze)
+
+    def spaces(self, section: EnvSection) -> Spaces:
+        obs = observation_dim(section.env.maze)  # D stores full observations; HIRO's subgoal is qpos[:15]
+        return Spaces(obs, len(AntProblem.action_scale), obs, 2 + len(HIRO_SUBGOAL_RANGE), section.option_horizon,
+                      section.horizon)
 
     def problem_spec(self, task: Task) -> dict[str, Any]:
         return {"env": "ant", "maze": task.env.maze, "regions": task.regions.to_list(), "initial": task.initial,

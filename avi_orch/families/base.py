@@ -226,6 +226,20 @@ class EnvSection:
     built_in: str | None = None  # the built-in layout's or maze's name (SpectRL's reference specs are keyed by it)
 
 
+@dataclass(frozen=True)
+class Spaces:
+    """The sizes a task's jobs make their arrays of, known before any job runs (the memory estimate
+    of ``avi_orch.task``): what a policy observes, its actions, what D stores per state, HIRO's
+    subgoal, and the step limits."""
+
+    obs: int
+    act: int
+    state: int
+    goal: int
+    option_horizon: int
+    horizon: int
+
+
 class Family(ABC):
     """An environment family: task sections in, problems out. Register one in ``avi_orch.families``."""
 
@@ -238,6 +252,11 @@ class Family(ABC):
     @abstractmethod
     def parse(self, raw: dict[str, Any]) -> EnvSection:
         """The ``[env]``, ``[regions]`` and ``[edges]`` tables of a task file, validated (``ConfigError``)."""
+
+    def spaces(self, section: EnvSection) -> Spaces:
+        """The sizes of a parsed section's spaces; a family without its own gives the smallest (its
+        jobs' memory estimate is then a lower bound)."""
+        return Spaces(1, 1, 1, 1, section.option_horizon, section.horizon)
 
     @abstractmethod
     def problem_spec(self, task: Task) -> dict[str, Any]:

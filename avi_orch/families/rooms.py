@@ -24,6 +24,7 @@ from avi_orch.families.base import (
     Family,
     OptionRollouts,
     Problem,
+    Spaces,
     TanhMLP,
     TaskRollouts,
 )
@@ -246,6 +247,9 @@ class RoomsFamily(Family):
         return EnvSection(RoomsEnvironment(layout, numbers.engine), regions, edges, numbers.horizon,
                           numbers.option_horizon, float(numbers.gamma), getattr(layout, "name", None))
 
+    def spaces(self, section: EnvSection) -> Spaces:
+        return Spaces(2, 2, 2, 2, section.option_horizon, section.horizon)  # the state is the position
+
     def problem_spec(self, task: Task) -> dict[str, Any]:
         env: RoomsEnvironment = task.env
         # the numpy engine computes what every key before the compiled engine computed: same identity
@@ -293,6 +297,9 @@ def _regions(spec: dict[str, Any], layout: Layout) -> RegionSet:
             size = float(cfg.size or layout.wall)
             _check_square_size(size, cfg.free_space, layout)
             rs = random_regions(layout, cfg.n, size, cfg.seed, cfg.free_space)
+            if (flat := rs.first_flat()) is not None:  # centre ± size/2 rounds to the centre: never entered
+                raise ConfigError(f"regions.size: a square of side {size:g} has no extent at the layout's "
+                                  f"coordinates ({rs.names[flat[0]]}); use a larger size")
         else:
             check_keys(spec, "regions.", common | {"list"})
             rs = RegionSet.from_list(_explicit_regions(spec.get("list")))
@@ -385,8 +392,10 @@ def _explicit_regions(items: Any) -> list[dict[str, Any]]:
                 raise ConfigError(f"{where}.{k}: two numbers [s0, s1] (got {shown(item[k])})")
             for j, v in enumerate(item[k]):
                 check_number(v, f"{where}.{k}[{j}]", {"ge": -1e15, "le": 1e15}, whole=False)
-        if any(h < lo for lo, h in zip(item["low"], item["high"], strict=True)):
-            raise ConfigError(f"{where} ({name}): high must be >= low on every dimension")
+        # a box of zero extent on a dimension is a point or a line: nothing enters it, its options never succeed
+        if any(not h > lo for lo, h in zip(item["low"], item["high"], strict=True)):
+            raise ConfigError(f"{where} ({name}): high must be > low on every dimension (got low {item['low']}, "
+                              f"high {item['high']}); give the region a positive width and height")
     return items
 
 

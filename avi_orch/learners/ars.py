@@ -28,21 +28,28 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from avi_orch.config import setting
-from avi_orch.families.base import Actor, OptionRollouts, Problem, StartSampler, TanhMLP
+from avi_orch.config import Need, factor, need, setting
+from avi_orch.families.base import Actor, OptionRollouts, Problem, Spaces, StartSampler, TanhMLP
 from avi_orch.learners.base import Learner, StopRule, TrainJob, TrainOutput, load_checkpoint, save_atomically
-from avi_orch.learners.policy import MLPPolicy
+from avi_orch.learners.policy import MAX_LAYERS, MAX_WIDTH, MLPPolicy, network_size
 from avi_orch.learners.sampling import standard_normal
+
+# Upper bounds of the learners' counts and widths: far above any sane setting, low enough that a typo (1e12)
+# is refused by name; what the accepted values allocate together is checked by the task's memory estimate.
+MAX_ITERATIONS = 1_000_000
+MAX_DIRECTIONS = 100_000
 
 
 @dataclass(frozen=True)
 class ARSConfig:
-    iterations: int = setting(200, "Iterations per option per round (the code's 200; the paper says 300).", gt=0)
-    directions: int = setting(30, "Perturbation directions N per iteration (2N rollouts).", gt=0)
-    top: int = setting(15, "Best directions b used in the update (at most `directions`).", gt=0)
+    iterations: int = setting(200, "Iterations per option per round (the code's 200; the paper says 300).", gt=0,
+                              le=MAX_ITERATIONS)
+    directions: int = setting(30, "Perturbation directions N per iteration (2N rollouts).", gt=0, le=MAX_DIRECTIONS)
+    top: int = setting(15, "Best directions b used in the update (at most `directions`).", gt=0, le=MAX_DIRECTIONS)
     noise: float = setting(0.05, "Perturbation scale ν.", gt=0)
     step_size: float = setting(0.3, "Step size α.", gt=0)
-    hidden: tuple[int, ...] = setting((30, 30), "Hidden layer widths of the tanh MLP option policy.", gt=0)
+    hidden: tuple[int, ...] = setting((30, 30), "Hidden layer widths of the tanh MLP option policy (at most 16 "
+                                                "layers).", gt=0, le=MAX_WIDTH)
     success_bonus: float = setting(10.0, "Sparse term of the ARS objective (the code's 10; the task reward "
                                          "stays 1).", gt=0)
     reference_step: bool = setting(True, "Keep the reference's extra factor ν in the ARS step (Q2).")
@@ -56,7 +63,27 @@ class ARSConfig:
                                         "(0: the reference).", ge=0)
 
     def check(self) -> str | None:
-        return "top: must not exceed learner.directions" if self.top > self.directions else None
+        if self.top > self.directions:
+            return f"top: must not exceed learner.directions ({self.directions}) (got {self.top})"
+        if len(self.hidden) > MAX_LAYERS:
+            return f"hidden: at most {MAX_LAYERS} layers (got {len(self.hidden)})"
+        return None
+
+    def memory(self, spaces: Spaces) -> list[Need]:
+        """The big arrays of one train job (bytes; ``train_ars``, the rollouts and the normaliser)."""
+        n, moves = self.directions, spaces.option_horizon + 1
+        d = network_size((spaces.obs, *self.hidden, spaces.act))
+        dirs = factor(self, "directions", "learner.")
+        hidden = ("learner.hidden", list(self.hidden), d / network_size((spaces.obs, 30, 30, spaces.act)))
+        horizon = ("env.option_horizon", spaces.option_horizon, moves / 21)
+        needs = [
+            need(4 * n * d * 8, dirs, hidden),  # delta and scaled (N, D), thetas (2N, D): float64
+            need(2 * 2 * n * sum(self.hidden) * 8, dirs, hidden),  # each layer's activations of the 2N rollouts
+            need(self.iterations * 2 * n * 22, factor(self, "iterations", "learner."), dirs),  # TRACED: 22 B a rollout
+        ]
+        if self.normalization != "none":  # the observations of all 2N rollouts, then gathered into one array
+            needs.append(need(2 * n * moves * (2 * 8 * spaces.obs + 1), dirs, horizon))
+        return needs
 
 
 class RunningStats:

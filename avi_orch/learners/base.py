@@ -8,7 +8,7 @@ progress, returns per-iteration training statistics, and turns a stored state in
 
 from __future__ import annotations
 
-import os
+import io
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from avi_orch.families.base import Actor, Problem, StartSampler, TaskRollouts
+from avi_orch.store.payloads import read_checked, write_checked
 
 
 @dataclass(frozen=True)
@@ -105,18 +106,35 @@ class Learner(ABC):
 
 
 def save_atomically(path: Path, write: Callable[[Any], None]) -> None:
-    """Write a checkpoint file whole or not at all (temporary file, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-    os.replace(tmp, path)
+    """Write a checkpoint file whole or not at all, with its checksum (``store.payloads.write_checked``)."""
+    write_checked(path, write)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any] | None:
     """A torch checkpoint (``weights_only``), or None when it is missing or damaged (it is removed:
     a damaged checkpoint only costs the work since the job started)."""
-    if not path.exists():
+    body = read_checked(path)
+    if body is None:
+        return None
+    import torch  # here: a command that loads no learner state never pays torch's import
+
+    try:
+        return torch.load(io.BytesIO(body), weights_only=True)
+    except Exception:
+        path.unlink(missing_ok=True)
+        return None
+
+
+def load_arrays(path: Path) -> dict[str, np.ndarray] | None:
+    """A checkpoint of numpy arrays (npz, no pickles), or None when it is missing or damaged (removed)."""
+    body = read_checked(path)
+    if body is None:
+        return None
+    try:
+        with np.load(io.BytesIO(body), allow_pickle=False) as arrays:
+            return dict(arrays)
+    except Exception:
+        path.unlink(missing_ok=True)
         return None
     import torch  # here: a command that loads no learner state never pays torch's import
 

@@ -21,6 +21,16 @@ if TYPE_CHECKING:
     import torch
 
 
+# Widest hidden layer and most layers a task may ask for (the memory estimate checks the rest).
+MAX_WIDTH = 10_000
+MAX_LAYERS = 16
+
+
+def network_size(sizes: tuple[int, ...]) -> int:
+    """Parameters (weights and biases) of an MLP with these layer widths."""
+    return sum(a * b + b for a, b in itertools.pairwise(sizes))
+
+
 @dataclass
 class MLPPolicy:
     sizes: tuple[int, ...]  # (input, hidden..., output)

@@ -47,31 +47,51 @@ import pandas as pd
 import torch
 from torch import nn
 
-from avi_orch.config import setting
+from avi_orch.config import Need, factor, need, setting
 from avi_orch.families.base import Actor as PolicyActor
-from avi_orch.families.base import EdgeMDP, Problem, StartSampler
-from avi_orch.learners.base import Learner, StopRule, TrainJob, TrainOutput, load_checkpoint, save_atomically
+from avi_orch.families.base import EdgeMDP, Problem, Spaces, StartSampler
+from avi_orch.learners.base import (
+    Learner,
+    StopRule,
+    TrainJob,
+    TrainOutput,
+    load_arrays,
+    load_checkpoint,
+    save_atomically,
+)
+from avi_orch.learners.policy import MAX_WIDTH, network_size
+
+# Upper bounds (far above any sane setting; the memory estimate checks what the accepted values allocate).
+MAX_BUFFER = 100_000_000
+MAX_BATCH = 1_000_000
+MAX_STEPS = 100_000_000
+MAX_EVERY = 1_000_000
 
 
 @dataclass(frozen=True)
 class TD3Config:
     hidden: tuple[int, int] = setting((300, 300), "Actor: obs → h0 → h1 → actions (tanh × bound); critics (two): "
-                                                  "obs → h0, concat action → h1 → 1.", gt=0, length=2)
+                                                  "obs → h0, concat action → h1 → 1.", gt=0, le=MAX_WIDTH, length=2)
     actor_lr: float = setting(1e-4, "Actor Adam learning rate.", gt=0)
     critic_lr: float = setting(1e-3, "Critics' Adam learning rate.", gt=0)
     gamma: float = setting(0.95, "TD discount (the ADP's stays `env.gamma`).", gt=0, lt=1)
     tau: float = setting(0.005, "Soft target update rate.", gt=0, le=1)
-    target_every: int = setting(2, "[code] Train steps between target updates.", gt=0)
-    actor_every: int = setting(1, "[code] Train steps between actor updates (the TD3 paper's delay is 2).", gt=0)
+    target_every: int = setting(2, "[code] Train steps between target updates.", gt=0, le=MAX_EVERY)
+    actor_every: int = setting(1, "[code] Train steps between actor updates (the TD3 paper's delay is 2).", gt=0,
+                               le=MAX_EVERY)
     target_noise: float = setting(0.2, "Target policy smoothing noise, raw action units (the code).", ge=0)
     target_noise_clip: float = setting(0.5, "Clip of the smoothing noise, raw action units.", ge=0)
     exploration_std: float = setting(3.0, "Gaussian exploration in raw action units (0.1 × the ant's bound 30).",
                                      gt=0)
-    batch_size: int = setting(100, "Minibatch size.", gt=0)
-    buffer_size: int = setting(200_000, "Replay capacity; the buffer carries over across rounds (npz).", gt=0)
-    train_every: int = setting(1, "[code] Counted env steps per train step (the paper: 2).", gt=0)
-    steps: int = setting(100_000, "Counted env steps per option per round (whole episodes, as the code).", gt=0)
-    warmup: int = setting(500, "First round only: uncounted steps of the noisy initial policy, no updates.", ge=0)
+    batch_size: int = setting(100, "Minibatch size (at most `buffer_size`).", gt=0, le=MAX_BATCH)
+    buffer_size: int = setting(200_000, "Replay capacity; the buffer carries over across rounds (npz).", gt=0,
+                               le=MAX_BUFFER)
+    train_every: int = setting(1, "[code] Counted env steps per train step (the paper: 2; at most `steps`).", gt=0,
+                               le=MAX_EVERY)
+    steps: int = setting(100_000, "Counted env steps per option per round (whole episodes, as the code).", gt=0,
+                         le=MAX_STEPS)
+    warmup: int = setting(500, "First round only: uncounted steps of the noisy initial policy, no updates.", ge=0,
+                          le=MAX_STEPS)
     timeout_terminal: bool = setting(False, "true: a timeout ends the TD target, the reference's Q17.")
     observation_normalization: str = setting(
         "none", "none: the raw observation (the reference); running: each dimension standardised by the "
@@ -79,6 +99,44 @@ class TD3Config:
         choices=("none", "running"))
     push_penalty: float = setting(10.0, "AntPush only: subtracted from the reward while the block's y "
                                         "displacement exceeds 0.01 (§3.2).", ge=0)
+
+    def check(self) -> str | None:
+        if self.train_every > self.steps:  # a round's step counter starts at 0: it would never reach a train step
+            return (f"train_every: must be <= learner.steps ({self.steps}) (got {self.train_every}); a round of "
+                    "fewer counted steps never trains")
+        return replay_check(self.batch_size, self.buffer_size)
+
+    def memory(self, spaces: Spaces) -> list[Need]:
+        """The big arrays of one train job (bytes): the networks with their optimiser state, the replay
+        buffer and a minibatch."""
+        return td3_memory(self, self.hidden, spaces.obs, spaces.act, (300, 300))
+
+
+def replay_check(batch_size: int, buffer_size: int) -> str | None:
+    """A minibatch must fit in the replay buffer: training starts once the buffer holds ``batch_size``
+    transitions, so a bigger batch would run every round to the end without one update."""
+    if batch_size > buffer_size:
+        return (f"batch_size: must be <= learner.buffer_size ({buffer_size}) (got {batch_size}); training "
+                "waits for a full batch in the buffer, so it would never start")
+    return None
+
+
+def td3_memory(cfg: Any, hidden: tuple[int, int], obs: int, act: int, default_hidden: tuple[int, int],
+               replay_row: int | None = None) -> list[Need]:
+    """The big arrays of a ``TD3`` agent with ``cfg``'s ``batch_size`` and ``buffer_size`` (bytes, float32):
+    each parameter with its target copy, gradient, Adam's two moments and the copies ``state()`` saves;
+    the replay ring (``replay_row`` bytes a transition) and the copy ``replay()`` or ``load`` makes beside
+    it; a minibatch with both critics' activations and their gradients."""
+    def params(h0: int, h1: int) -> int:
+        actor = network_size((obs, h0, h1, act))
+        return actor + 2 * (obs * h0 + h0 + (h0 + act) * h1 + h1 + h1 + 1)
+
+    row = (2 * obs + act + 2) * 4 if replay_row is None else replay_row
+    nets = ("learner.hidden", list(hidden), params(*hidden) / params(*default_hidden))
+    batch = factor(cfg, "batch_size", "learner.")
+    return [need(7 * 4 * params(*hidden), nets),
+            need(2 * cfg.buffer_size * row, factor(cfg, "buffer_size", "learner.")),
+            need(cfg.batch_size * (row + 12 * 4 * sum(hidden)), batch, nets)]
 
 
 class RunningNormalizer:
@@ -620,8 +678,10 @@ class TD3Learner(Learner):
             return None
         try:
             tag = json.loads(state.pop("progress"))
-            with np.load(npz, allow_pickle=False) as arrays:
-                replay = dict(arrays)
+            replay = load_arrays(npz)
+            if replay is None:  # failed its checksum (and is gone): the pair is of no use
+                pt.unlink(missing_ok=True)
+                return None
             if int(replay.pop("steps")) != tag["steps"] or int(replay.pop("episodes")) != tag["episodes"]:
                 return None  # killed between writing the two halves: the pair does not match
             agent.load_state(state, replay)

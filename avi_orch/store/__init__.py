@@ -12,10 +12,11 @@ from avi_orch.store.payloads import (
     ChecksumError,
     DiskFull,
     StoreError,
+    StoreUnavailable,
     is_disk_full,
     read_payload,
     write_payload,
 )
 
-__all__ = ["PRUNED", "Arrays", "ArtifactRef", "ChecksumError", "DiskFull", "Store", "StoreError", "is_disk_full",
-           "read_payload", "write_payload"]
+__all__ = ["PRUNED", "Arrays", "ArtifactRef", "ChecksumError", "DiskFull", "Store", "StoreError", "StoreUnavailable",
+           "is_disk_full", "read_payload", "write_payload"]

@@ -33,6 +33,7 @@ import fcntl
 import functools
 import io
 import json
+import logging
 import os
 import shutil
 import sqlite3
@@ -46,8 +47,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from avi_orch.config import NAME_PATTERN
+from avi_orch.store.layout import CATALOG_FOLDER_FILES, PARTS, claim, is_store, mark, own_tmp, refuse_links
 from avi_orch.store.objects import (
+    WRITER,
     CoordinatorLease,
+    LocalObjects,
     Objects,
     default_catalog,
     lease_for,
@@ -61,6 +65,7 @@ from avi_orch.store.payloads import (
     ChecksumError,
     DiskFull,
     StoreError,
+    StoreUnavailable,
     is_disk_full,
     manifest_path,
     payload_path,
@@ -87,6 +92,16 @@ ARTIFACT_COLUMNS = ("key", "kind", "format", "path", "sha256", "bytes", "created
 JSON_COLUMNS = ("parents", "config", "meta")  # JSON text in the catalog, JSON values in a manifest
 RUN_COLUMNS = ("name", "task_name", "task_hash", "seed", "task", "created", "status", "options_from")
 REF_COLUMNS = ("run", "key", "stage", "edge", "round", "wall_seconds")
+
+
+def catalog_json(text: Any, what: str, location: Path | str) -> Any:
+    """A JSON column of the catalog, decoded; damaged text is one ``StoreError`` pointing at the rebuild
+    (the manifests hold the same rows)."""
+    try:
+        return json.loads(text)
+    except (TypeError, ValueError):
+        raise StoreError(f"the catalog of {location} is damaged ({what} is not JSON); "
+                         f"{rebuild_hint(location)}") from None
 
 
 def rebuild_hint(root: Path | str) -> str:
@@ -162,6 +177,27 @@ def manifested_runs(root: Path | Objects) -> set[str]:
     return {p.parent.name for p in (root / "runs").glob("*/run.json")}
 
 
+def misnamed_runs(root: Path | Objects) -> dict[str, str]:
+    """Run folders whose manifest names another run (a renamed folder): folder -> the manifest's name.
+    A run's name is its manifest's, since its refs and job log say that name."""
+    objects = root if isinstance(root, Objects) else LocalObjects(root)
+    found: dict[str, str] = {}
+    for rel in objects.list("runs/*/run.json"):
+        folder = rel.split("/")[1]
+        try:
+            name = json.loads(objects.read(rel)).get("name")
+        except (OSError, ValueError, AttributeError):
+            continue  # unreadable: fsck reports it as such
+        if isinstance(name, str) and name != folder:
+            found[folder] = name
+    return found
+
+
+def misnamed_hint(location: Path | str, folder: str, name: str) -> str:
+    return (f"the run folder {location}/runs/{folder} holds the manifest of run {name!r} (renamed?); rename it "
+            f"back (mv {location}/runs/{folder} {location}/runs/{name})")
+
+
 def any_object(root: Path | Objects) -> bool:
     """Whether any payload or manifest is under ``objects/`` (cheap on a folder: stops at the first)."""
     if isinstance(root, Objects):
@@ -195,19 +231,18 @@ def filesystem_type(path: Path, mountinfo: str | None = None) -> str:
 
 
 def stale_tmp(root: Path) -> list[Path]:
-    """Half-written files left by writers that have died (their pid is in the name)."""
-    tmp, ckpt = root / "tmp", root / "checkpoints"
+    """Half-written files left by writers that have died: only names the store generates (with the
+    writer's pid), never a link, never anything else a folder holds."""
     found = []
-    for f in (list(tmp.iterdir()) if tmp.is_dir() else []) + (list(ckpt.glob("*.tmp")) if ckpt.is_dir() else []):
-        try:  # payloads: <key>.<pid>.<ns><ext>; manifests, job logs: <what>.<pid>.<...>; checkpoints: <name>.<pid>.tmp
-            pid = int(f.name.split(".")[1 if f.parent.name == "tmp" else -2])
+    for path, pid in own_tmp(root):
+        try:
             os.kill(pid, 0)
             continue  # its writer is still alive (another run in this store)
-        except (IndexError, ValueError, ProcessLookupError):
+        except ProcessLookupError:
             pass
-        except PermissionError:
+        except (PermissionError, OverflowError):
             continue
-        found.append(f)
+        found.append(path)
     return found
 
 
@@ -256,8 +291,10 @@ class Store:
     of the catalog, the locks, the job scratch (checkpoints, progress) and the temporary files.
     """
 
-    def __init__(self, root: str | Path, create: bool = True, catalog: str | Path | None = None) -> None:
+    def __init__(self, root: str | Path, create: bool = True, catalog: str | Path | None = None,
+                 readonly: bool = False) -> None:
         self._db: sqlite3.Connection | None = None
+        self.readonly = readonly and not create  # reads only: works on a read-only folder or mount
         self._lease: CoordinatorLease | None = None
         self.objects: Objects = open_objects(root)
         self.location = self.objects.url  # how messages name the store (what to pass as --store)
@@ -284,16 +321,26 @@ class Store:
                 raise StoreError(f"the catalog folder {self.root} {what}; pass a folder with --catalog")
             raise StoreError(f"the store {self.root} {what}; pass a folder (new or existing) with --store")
         held = self.objects if remote else self.root
+        refuse_links(self.root)
         if not catalog.exists():
+            if not remote and not is_store(self.root):
+                if not create:
+                    raise StoreError(f"no avi-orch store at {self.location} (expected {catalog})")
+                claim(self.root)  # refused unless new or empty: the store owns only what it made
             if any_object(held) or manifested_runs(held):
                 raise StoreError(f"the catalog {catalog} is missing, but {self.location}/objects holds payloads; "
                                  + rebuild_hint(self.location))
             if not create:
                 raise StoreError(f"no avi-orch store at {self.location} (expected {catalog})")
+            if remote:
+                claim(self.root, CATALOG_FOLDER_FILES)
         elif not catalog.is_file():
             raise StoreError(f"the catalog {catalog} is not a file; {rebuild_hint(self.location)}")
-        for sub in ("runs", "tmp", "checkpoints") if remote else ("objects", "runs", "tmp", "quarantine",
-                                                                  "checkpoints"):
+        if self.readonly:
+            self._open_readonly(catalog)
+            return
+        mark(self.root)  # a store made before the marker gets it
+        for sub in ("runs", "tmp", "checkpoints") if remote else PARTS:
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         if remote:
             self.catalog_id = self._catalog_identity()
@@ -311,6 +358,39 @@ class Store:
                 if attempt == 49 or not ("locked" in str(exc) or "busy" in str(exc)):
                     raise
                 time.sleep(0.1)
+
+    def _open_readonly(self, catalog: Path) -> None:
+        """Open the catalog without writing anything: ``mode=ro``, or, where SQLite cannot even make the
+        WAL's shared-memory file (a read-only folder, so no writer can be there), as immutable."""
+        uri = catalog.resolve().as_uri()
+        for flags in ("?mode=ro", "?immutable=1"):
+            db = sqlite3.connect(uri + flags, uri=True, timeout=60, isolation_level=None)
+            try:
+                db.execute("SELECT count(*) FROM sqlite_master").fetchone()
+            except sqlite3.OperationalError:
+                db.close()
+                if flags == "?immutable=1":
+                    raise
+                continue
+            self._db = db
+            break
+        self._refuse_lost_catalog()
+        if self.objects.remote:
+            self._warn_superseded()
+
+    def _warn_superseded(self) -> None:
+        """A remote store's catalog that another catalog has written the store through since (a failover)
+        may miss what that one wrote: its tables are read, with one line saying so."""
+        try:
+            ours = json.loads((self.root / "store.json").read_text()).get("catalog_id")
+            writer = json.loads(self.objects.read(WRITER))
+        except (OSError, ValueError, AttributeError):
+            return
+        if isinstance(writer, dict) and ours and writer.get("catalog_id") != ours:
+            logging.getLogger("avi_orch").warning(
+                "the catalog %s is not the store's current one (%s has been written through host %s, %s, since); "
+                "its tables may be out of date: run 'avi-orch fsck --store %s --rebuild' to catch up",
+                self.root, self.location, writer.get("host"), writer.get("catalog"), self.location)
 
     def _catalog_identity(self) -> str:
         return catalog_identity(self.root, self.objects)
@@ -337,6 +417,10 @@ class Store:
         if not known and not artifacts and (on_disk or any_object(held)):
             raise StoreError(f"the catalog {catalog} is empty, but {self.location}/objects holds payloads (the "
                              f"catalog was replaced, or lost its -wal file); {rebuild_hint(self.location)}")
+        misnamed = misnamed_runs(held)
+        if misnamed:
+            folder, name = sorted(misnamed.items())[0]
+            raise StoreError(misnamed_hint(self.location, folder, name))
         if on_disk - known:
             lost = sorted(on_disk - known)
             why = "written from another catalog" if self.objects.remote else "catalog writes lost, e.g. its -wal file"
@@ -366,7 +450,7 @@ class Store:
     def commit(self, ref: ArtifactRef, parents: Iterable[str], config: dict[str, Any], meta: dict[str, Any]) -> None:
         """Index a written payload: its manifest first (what a rebuild reads), then its catalog row."""
         if self._lease is not None and self._lease.lost:
-            raise StoreError(self._lease.lost)
+            raise StoreUnavailable(self._lease.lost)  # a failure to resume from, not bad input
         row = (ref.key, ref.kind, ref.format, ref.path, ref.sha256, ref.bytes, time.time(),
                json.dumps(sorted(set(parents))), json.dumps(config, sort_keys=True, default=str),
                json.dumps(meta, sort_keys=True))
@@ -407,7 +491,7 @@ class Store:
         row = self.db.execute(f"SELECT {column} FROM artifacts WHERE key=?", (key,)).fetchone()
         if row is None:
             raise StoreError(f"no artifact with key {key}")
-        return json.loads(row[0])
+        return catalog_json(row[0], f"the {column} of artifact {key}", self.location)
 
     def verified(self, key: str) -> ArtifactRef | None:
         """The artifact if it exists and checks out; a damaged one is quarantined and forgotten."""
@@ -426,8 +510,10 @@ class Store:
     def quarantine(self, ref: ArtifactRef) -> None:
         """Move a damaged payload aside and forget it (its manifest goes: a rebuild must not bring it back)."""
         payload_path(self.root, ref)  # a damaged row names no path to follow
+        if self.readonly:  # a reader reports damage; moving it aside is for a command that may write
+            return
         self._drop_manifest(ref)
-        if self.objects.exists(ref.path):
+        if self.objects.exists(ref.path) and not self.objects.links(ref.path):  # a link is not the store's to move
             self.objects.move(ref.path, f"quarantine/{ref.key}.{int(time.time())}{FORMATS[ref.format]}")
         self.db.execute("DELETE FROM artifacts WHERE key=?", (ref.key,))
 
@@ -614,10 +700,19 @@ class Store:
         else:
             runs = [run] if run else [p.name for p in (self.root / "runs").iterdir() if p.is_dir()]
             files = sorted(f for r in runs for f in (self.root / "runs" / r / "jobs").glob("*.parquet"))
-        if not files:
+        tables = []
+        for f in files:
+            try:
+                tables.append(pq.read_table(f))
+            except (OSError, pa.ArrowException) as exc:  # cut short by a crash or damaged: the rest still counts
+                name = getattr(f, "name", "a job-log file")
+                logging.getLogger("avi_orch").warning("skipping the unreadable job-log file %s (%s); 'avi-orch fsck "
+                                                      "--store %s --yes' sets it aside", name, type(exc).__name__,
+                                                      self.location)
+        if not tables:
             return pd.DataFrame(columns=["run", "key", "kind", "edge", "round", "status", "attempt", "start",
                                          "end", "seconds", "samples", "worker_pid", "error"])
-        df = pa.concat_tables([pq.read_table(f) for f in files]).to_pandas()
+        df = pa.concat_tables(tables).to_pandas()
         return df.sort_values(["start", "run"], ignore_index=True)
 
 

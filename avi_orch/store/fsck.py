@@ -22,8 +22,11 @@ store whose coordinator machine is gone.
 
 from __future__ import annotations
 
+import fcntl
+import io
 import json
 import os
+import re
 import sqlite3
 import time
 from collections.abc import Iterator
@@ -31,6 +34,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from avi_orch.store.catalog import (
     _SCHEMA,
@@ -41,9 +47,12 @@ from avi_orch.store.catalog import (
     RUN_COLUMNS,
     catalog_error,
     catalog_identity,
+    misnamed_hint,
+    misnamed_runs,
     os_error,
     stale_tmp,
 )
+from avi_orch.store.layout import MARKER, is_store, refuse_links
 from avi_orch.store.locks import store_lock
 from avi_orch.store.objects import LEASE, Objects, default_catalog, lease_for, local_path, open_objects
 from avi_orch.store.payloads import (
@@ -51,6 +60,7 @@ from avi_orch.store.payloads import (
     KEY,
     KIND,
     StoreError,
+    checked_body,
     manifest_path,
     object_path,
 )
@@ -72,8 +82,11 @@ class Where:
 def where(location: str | Path, catalog: str | Path | None = None) -> Where:
     objects = open_objects(location)
     if not objects.remote:
-        return Where(objects, local_path(location), objects.url)
-    return Where(objects, Path(catalog) if catalog is not None else default_catalog(objects.url), objects.url)
+        at = Where(objects, local_path(location), objects.url)
+    else:
+        at = Where(objects, Path(catalog) if catalog is not None else default_catalog(objects.url), objects.url)
+    refuse_links(at.catalog)  # fsck follows no link out of the store, and so cleans nothing outside it
+    return at
 
 SHOWN = 10  # findings listed per class; the rest are counted
 
@@ -124,11 +137,21 @@ def _store_lock(at: Where, adopt: bool = False) -> Iterator[Any]:
 
 
 def _lock_busy(at: Where) -> bool:
+    """Whether a run holds the store lock: probed through a read-only descriptor, so a check writes
+    nothing (and works on a read-only store)."""
     try:
-        with store_lock(at.catalog, "avi-orch fsck"):
+        fd = os.open(at.catalog / "lock", os.O_RDONLY)
+    except OSError:
+        fd = -1
+    if fd >= 0:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        except OSError:
             pass
-    except StoreError:
-        return True
+        finally:
+            os.close(fd)
     return at.remote and at.objects.exists(LEASE)  # another machine's coordinator may be writing
 
 
@@ -139,8 +162,8 @@ def _require_store(at: Where) -> None:
             raise StoreError(f"no avi-orch store at {at.location} (no objects there, and no catalog in {at.catalog})")
         return
     root = at.catalog
-    if not root.is_dir() or not ((root / "catalog.sqlite").exists() or (root / "objects").is_dir()):
-        raise StoreError(f"no avi-orch store at {root} (expected {root / 'catalog.sqlite'} or {root / 'objects'})")
+    if not root.is_dir() or not is_store(root):  # a folder that is not ours is never "repaired"
+        raise StoreError(f"no avi-orch store at {root} (expected {root / 'catalog.sqlite'} or {root / MARKER})")
 
 
 # ---------------------------------------------------------------------- reading what is there
@@ -150,7 +173,12 @@ def read_catalog(root: Path) -> tuple[dict[str, dict[str, Any]] | None, dict[str
     if not path.is_file():
         return None, {}, [], "it is missing"
     try:
-        db = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=10)
+        db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=10)
+        try:
+            db.execute("SELECT count(*) FROM sqlite_master").fetchone()
+        except sqlite3.OperationalError:  # a read-only folder, where SQLite cannot make the WAL's -shm
+            db.close()
+            db = sqlite3.connect(f"{path.resolve().as_uri()}?immutable=1", uri=True, timeout=10)
     except sqlite3.Error as exc:
         return None, {}, [], str(exc)
     try:
@@ -171,11 +199,13 @@ def read_catalog(root: Path) -> tuple[dict[str, dict[str, Any]] | None, dict[str
         db.close()
 
 
+PAYLOAD_NAME = re.compile(r"objects/([a-z][a-z_]{0,31})/([0-9a-f]{2})/(\2[0-9a-f]{30})(\.parquet|\.pt|\.npz)")
+
+
 def payload_files(at: Where) -> dict[str, str]:
-    """Every payload under ``objects/`` by key, as a path in the store (manifests, ``.json``, are not payloads)."""
-    exts = set(FORMATS.values())
-    return {rel.rsplit("/", 1)[-1].split(".")[0]: rel for rel in at.objects.list("objects/*/*/*")
-            if os.path.splitext(rel)[1] in exts}
+    """Every payload under ``objects/`` by key, as a path in the store: only names the store gives its
+    payloads (manifests, ``.json``, and whatever else lies there are not payloads, and never removed)."""
+    return {m.group(3): rel for rel in at.objects.list("objects/*/*/*") if (m := PAYLOAD_NAME.fullmatch(rel))}
 
 
 def read_manifests(at: Where, report: Report) -> dict[str, dict[str, Any]]:
@@ -209,6 +239,8 @@ def _canonical(row: dict[str, Any]) -> bool:
 
 def verify(at: Where, row: dict[str, Any]) -> str:
     """'' when the row's payload is whole, else what is wrong with it ('missing' or why it is damaged)."""
+    if at.objects.links(row["path"]):
+        return "damaged: a symbolic link (not followed)"
     try:
         size = at.objects.size(row["path"])
     except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
@@ -244,9 +276,13 @@ def _check(at: Where, fix: bool) -> Report:
     root = at.location
     report = Report(root)
     busy = not fix and _lock_busy(at)
-    artifacts, runs, _, why = read_catalog(at.catalog)
+    artifacts, runs, refs, why = read_catalog(at.catalog)
     manifests = read_manifests(at, report)
     rebuild_hint = f"run 'avi-orch fsck --store {root} --rebuild' to rebuild the catalog from the payloads"
+    for folder, name in sorted(misnamed_runs(at.objects).items()):
+        report.add("misnamed runs", misnamed_hint(root, folder, name))
+    for rel in at.objects.links("objects/*/*/*") + at.objects.links("runs/*/*"):
+        report.add("links", f"{rel} is a symbolic link; the store neither follows nor removes it (remove it by hand)")
     if artifacts is None:  # still verify what a rebuild would restore
         report.add("catalog", f"{at.catalog / 'catalog.sqlite'} cannot be used: {why}")
         report.notes.append(f"store {root}: {len(manifests)} artifacts in manifests")
@@ -256,6 +292,17 @@ def _check(at: Where, fix: bool) -> Report:
             report.add("lost from the catalog", f"{_short(manifests[key])} has a manifest but no catalog row")
         for name in sorted(manifested_runs(at.objects) - set(runs)):
             report.add("lost from the catalog", f"run {name} has a run.json but no catalog row")
+        for problem in damaged_rows(artifacts, runs):
+            report.add("damaged catalog rows", problem)
+        for what, line in run_findings(at, artifacts, runs, refs):
+            report.add(what, line)
+    bad_logs = unreadable_job_logs(at)
+    for rel in bad_logs:
+        report.add("unreadable job logs", f"{rel} (cut short or damaged; --yes sets it aside in quarantine/)")
+    bad_checkpoints = damaged_checkpoints(at.catalog)
+    for path in bad_checkpoints:
+        report.add("damaged checkpoints", f"{path.relative_to(at.catalog)} fails its checksum (--yes removes it; "
+                                          "its job restarts from the round's start)")
     rows = manifests if artifacts is None else artifacts
     bad: list[dict[str, Any]] = []
     for row in rows.values():
@@ -268,9 +315,11 @@ def _check(at: Where, fix: bool) -> Report:
             report.add("missing" if problem == "missing" else "damaged",
                        _short(row) + ("" if problem == "missing" else f": {problem[9:]}"))
             bad.append(row)
-    if report.problems.get("catalog") or report.problems.get("lost from the catalog") \
-            or report.problems.get("without manifest"):
+    if any(report.problems.get(k) for k in ("catalog", "lost from the catalog", "without manifest", "lost refs",
+                                             "damaged catalog rows")):
         report.hint = rebuild_hint
+    if report.problems.get("misnamed runs"):
+        report.hint = "rename each misnamed run folder back, then run fsck again"
     files = payload_files(at)
     orphans = sorted(files[k] for k in set(files) - set(rows))
     tmp = stale_tmp(at.catalog)
@@ -293,13 +342,175 @@ def _check(at: Where, fix: bool) -> Report:
             path.unlink(missing_ok=True)
         if orphans or tmp:
             report.done.append(f"removed {len(orphans)} orphans and {len(tmp)} stale temporary files")
-        report.problems.pop("orphans", None)
-        report.problems.pop("stale tmp", None)
-    elif report.problems.get("orphans") or tmp or bad:
+        set_aside(at, bad_logs, report)
+        for path in bad_checkpoints:
+            path.unlink(missing_ok=True)
+        if bad_checkpoints:
+            report.done.append(f"removed {len(bad_checkpoints)} damaged checkpoints")
+        for what in ("orphans", "stale tmp", "unreadable job logs", "damaged checkpoints"):
+            report.problems.pop(what, None)
+    elif report.problems.get("orphans") or tmp or bad or bad_logs or bad_checkpoints:
         fix_hint = (f"'avi-orch fsck --store {root} --yes' quarantines damaged payloads, forgets missing ones and "
                     "removes orphans and stale temporary files; 'avi-orch resume RUN' recomputes what a run lacks")
         report.hint = f"{report.hint}; {fix_hint}" if report.hint else fix_hint
     return report
+
+
+def damaged_rows(artifacts: dict[str, dict[str, Any]], runs: dict[str, dict[str, Any]]) -> list[str]:
+    """Catalog rows whose JSON columns do not parse (the manifests hold them whole: a rebuild restores them)."""
+    found = []
+    for key, row in artifacts.items():
+        for column in JSON_COLUMNS:
+            try:
+                json.loads(row[column])
+            except (TypeError, ValueError):
+                found.append(f"artifact {key}: its {column} is not JSON")
+    for name, row in runs.items():
+        if row.get("options_from"):
+            try:
+                json.loads(row["options_from"])
+            except (TypeError, ValueError):
+                found.append(f"run {name}: its options_from is not JSON")
+    return found
+
+
+def _ref_slot(ref: dict[str, Any]) -> tuple[str, str, str, int]:
+    return ref["run"], ref["stage"], ref["edge"], int(ref["round"])
+
+
+def logged_refs(at: Where, name: str) -> dict[tuple[str, str, str, int], dict[str, Any]]:
+    """A run's refs as its own files record them: the last line of each slot in ``refs.jsonl``."""
+    latest: dict[tuple[str, str, str, int], dict[str, Any]] = {}
+    try:
+        text = at.objects.read(f"runs/{name}/refs.jsonl").decode(errors="replace")
+    except (FileNotFoundError, IsADirectoryError):
+        return latest
+    for line in text.splitlines():
+        try:
+            ref = json.loads(line)
+            ref = {c: ref[c] for c in REF_COLUMNS}
+            slot = _ref_slot(ref)
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut short by a crash
+        if ref["run"] == name:
+            latest[slot] = ref
+    return latest
+
+
+def job_log_refs(at: Where, name: str) -> dict[tuple[str, str, str, int], dict[str, Any]]:
+    """The refs a run's job log implies: each stage, edge and round's last finished job (its wall clock
+    from the run's start), for slots whose ``refs.jsonl`` line was lost."""
+    found: dict[tuple[str, str, str, int], dict[str, Any]] = {}
+    created = None
+    try:
+        created = float(json.loads(at.objects.read(f"runs/{name}/run.json"))["created"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    for rel in at.objects.list(f"runs/{name}/jobs/*.parquet"):
+        try:
+            rows = pq.read_table(io.BytesIO(at.objects.read(rel))).to_pylist()
+        except (OSError, pa.ArrowException):
+            continue
+        for row in rows:
+            if row.get("status") != "done" or row.get("run") != name:
+                continue
+            ref = {"run": name, "key": row["key"], "stage": row["kind"], "edge": row["edge"],
+                   "round": int(row["round"]), "wall_seconds": float(row["end"]) - (created or float(row["start"]))}
+            slot = _ref_slot(ref)
+            if slot not in found or found[slot]["wall_seconds"] <= ref["wall_seconds"]:
+                found[slot] = ref
+    return found
+
+
+def expected_refs(at: Where, name: str, artifacts: dict[str, dict[str, Any]]
+                  ) -> dict[tuple[str, str, str, int], dict[str, Any]]:
+    """Every ref a run's files say it has: ``refs.jsonl``, then its job log (with the companions each
+    finished job's artifact names) for slots that file lacks."""
+    refs = logged_refs(at, name)
+    for slot, ref in job_log_refs(at, name).items():
+        if slot in refs:
+            continue
+        refs[slot] = ref
+        meta = artifacts.get(ref["key"], {}).get("meta") or "{}"
+        try:
+            companions = json.loads(meta).get("companions", {}) if isinstance(meta, str) else {}
+        except (ValueError, AttributeError):
+            companions = {}
+        for kind, key in companions.items():
+            refs.setdefault((name, kind, ref["edge"], ref["round"]), {**ref, "key": key, "stage": kind})
+    return refs
+
+
+def run_findings(at: Where, artifacts: dict[str, dict[str, Any]], runs: dict[str, dict[str, Any]],
+                 refs: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """What each catalogued run lacks: refs its files record but the catalog does not ('lost refs': a
+    rebuild restores them), and refs whose artifact is gone ('runs lacking outputs': resume recomputes)."""
+    found: list[tuple[str, str]] = []
+    have: dict[tuple[str, str, str, int], str] = {_ref_slot(r): r["key"] for r in refs}
+    lacking: dict[str, int] = {}
+    for name in sorted(runs):
+        for slot, ref in sorted(expected_refs(at, name, artifacts).items()):
+            if slot not in have and ref["key"] in artifacts:
+                found.append(("lost refs", f"run {name}: {slot[1]} {slot[2] or '-'} round {slot[3]} -> {ref['key']} "
+                                           "is in its files but not in the catalog"))
+    for ref in refs:
+        if ref["run"] in runs and ref["key"] not in artifacts:
+            lacking[ref["run"]] = lacking.get(ref["run"], 0) + 1
+            if lacking[ref["run"]] <= SHOWN:
+                found.append(("runs lacking outputs", f"run {ref['run']}: {ref['stage']} {ref['edge'] or '-'} round "
+                                                      f"{ref['round']} ({ref['key']}) is missing or quarantined; "
+                                                      f"'avi-orch resume {ref['run']}' recomputes it"))
+    return found
+
+
+def gc_refusal(store: Any) -> str:
+    """'' when ``gc`` may delete what the catalog calls unreferenced; else why not: a run whose own files
+    reference artifacts the catalog's refs lack (a lost refs table, a rebuild from a renamed folder) would
+    lose them."""
+    at = Where(store.objects, store.root, store.location)
+    artifacts, runs, refs, why = read_catalog(at.catalog)
+    if artifacts is None:
+        return f"gc: the catalog cannot be read ({why}); run 'avi-orch fsck --store {at.location}' first"
+    misnamed = misnamed_runs(at.objects)
+    if misnamed:
+        folder, name = sorted(misnamed.items())[0]
+        return f"gc: {misnamed_hint(at.location, folder, name)}; gc deletes nothing until then"
+    lost = [line for what, line in run_findings(at, artifacts, runs, refs) if what == "lost refs"]
+    if lost:
+        return (f"gc: {len(lost)} refs that runs' files record are missing from the catalog (first: {lost[0]}); "
+                f"gc would delete what they use: run 'avi-orch fsck --store {at.location} --rebuild' first")
+    return ""
+
+
+def unreadable_job_logs(at: Where) -> list[str]:
+    """Job-log files that do not read as Parquet (cut short by a crash or damaged)."""
+    bad = []
+    for rel in at.objects.list("runs/*/jobs/*.parquet"):
+        try:
+            pq.read_table(io.BytesIO(at.objects.read(rel)))
+        except (OSError, pa.ArrowException):
+            bad.append(rel)
+    return bad
+
+
+def set_aside(at: Where, rels: list[str], report: Report) -> None:
+    """Move unreadable job-log files to ``quarantine/`` (kept, but no longer read)."""
+    for rel in rels:
+        at.objects.move(rel, f"quarantine/{rel.replace('/', '--')}")
+    if rels:
+        report.done.append(f"set aside {len(rels)} unreadable job-log files in quarantine/")
+
+
+CHECKPOINT_NAME = re.compile(r"[0-9a-f]{32}(?:\.[a-z]+)*\.(?:pt|npz)")
+
+
+def damaged_checkpoints(root: Path) -> list[Path]:
+    """Within-job checkpoints (``checkpoints/<key>...``) that fail their checksum line."""
+    folder = root / "checkpoints"
+    if not folder.is_dir() or folder.is_symlink():
+        return []
+    return sorted(p for p in folder.iterdir() if CHECKPOINT_NAME.fullmatch(p.name) and p.is_file()
+                  and not p.is_symlink() and checked_body(p.read_bytes()) is None)
 
 
 def _forget(at: Where, rows: list[dict[str, Any]], report: Report) -> None:
@@ -336,6 +547,10 @@ def rebuild(root: str | Path, remove_orphans: bool = False, catalog: str | Path 
 
 
 def _rebuild(at: Where, remove_orphans: bool) -> Report:
+    misnamed = misnamed_runs(at.objects)
+    if misnamed:  # a run's refs and job log name it: rebuilt under its folder's name it would own nothing
+        folder, name = sorted(misnamed.items())[0]
+        raise StoreError(misnamed_hint(at.location, folder, name) + "; nothing was changed")
     report = Report(at.location)
     old_artifacts, old_runs, old_refs, why = read_catalog(at.catalog)
     report.notes.append(f"old catalog: {'readable' if old_artifacts is not None else 'unusable, ' + why}")
@@ -354,7 +569,8 @@ def _rebuild(at: Where, remove_orphans: bool) -> Report:
         elif problem:
             report.add("damaged", f"{_short(row)}: {problem[9:]}; quarantined")
             at.objects.remove(manifest_path(row["kind"], key))
-            at.objects.move(row["path"], f"quarantine/{key}.{int(time.time())}{Path(row['path']).suffix}")
+            if not at.objects.links(row["path"]):  # a link is left alone: the store removes only its own files
+                at.objects.move(row["path"], f"quarantine/{key}.{int(time.time())}{Path(row['path']).suffix}")
         else:
             artifacts[key] = row
             if key in backfilled:
@@ -373,6 +589,7 @@ def _rebuild(at: Where, remove_orphans: bool) -> Report:
             path.unlink(missing_ok=True)
         else:
             report.add("stale tmp", f"{path.relative_to(at.catalog)} (--yes removes it)")
+    set_aside(at, unreadable_job_logs(at), report)  # a cut-short job-log file would break every jobs table
     kept = _swap_in(at.catalog, artifacts, runs, refs)
     report.done.append(f"rebuilt the catalog: {len(runs)} runs, {len(artifacts)} artifacts, {len(refs)} refs"
                        + (f"; the old catalog is kept as {kept}" if kept else ""))
@@ -428,24 +645,12 @@ def _rebuild_runs(at: Where, old_runs: dict[str, dict[str, Any]], report: Report
 
 def _rebuild_refs(at: Where, old_refs: list[dict[str, Any]], runs: dict[str, dict[str, Any]],
                   artifacts: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """The old catalog's refs (if readable) overlaid with each run's refs.jsonl: the last line of each
-    (run, stage, edge, round) wins, as it did in the catalog; only refs whose artifact exists."""
-    latest: dict[tuple[str, str, str, int], dict[str, Any]] = {}
-    for ref in old_refs:
-        latest[(ref["run"], ref["stage"], ref["edge"], ref["round"])] = ref
+    """The old catalog's refs (if readable) overlaid with what each run's files record (``expected_refs``:
+    the last line of each slot of refs.jsonl, then the job log for slots it lacks), so a rebuilt
+    catalog references everything the old one did; only refs whose artifact exists."""
+    latest: dict[tuple[str, str, str, int], dict[str, Any]] = {_ref_slot(r): r for r in old_refs}
     for name in runs:
-        try:
-            text = at.objects.read(f"runs/{name}/refs.jsonl").decode(errors="replace")
-        except FileNotFoundError:
-            continue
-        for line in text.splitlines():
-            try:
-                ref = json.loads(line)
-                ref = {c: ref[c] for c in REF_COLUMNS}
-            except (ValueError, KeyError, TypeError):
-                continue  # a line cut short by a crash
-            if ref["run"] == name:
-                latest[(ref["run"], ref["stage"], ref["edge"], ref["round"])] = ref
+        latest.update(expected_refs(at, name, artifacts))
     return [r for r in latest.values() if r["run"] in runs and r["key"] in artifacts]
 
 
@@ -473,7 +678,9 @@ def _swap_in(root: Path, artifacts: dict[str, dict[str, Any]], runs: dict[str, d
         catalog = root / "catalog.sqlite"
         kept = ""
         if catalog.exists():
-            kept = f"catalog.sqlite.damaged-{time.strftime('%Y%m%dT%H%M%S')}"
+            stamp = f"catalog.sqlite.damaged-{time.strftime('%Y%m%dT%H%M%S')}"
+            kept = next(name for n in range(1, 10_000) if not (root / (name := stamp + (f"-{n}" if n > 1 else "")))
+                        .exists())  # two rebuilds within a second keep both old catalogs
             os.link(catalog, root / kept)
         for suffix in ("-wal", "-shm", "-journal"):
             side = root / f"catalog.sqlite{suffix}"

@@ -34,6 +34,11 @@ class StoreError(RuntimeError):
     """The store is missing, damaged or used inconsistently."""
 
 
+class StoreUnavailable(StoreError):
+    """The store's backend failed or stopped answering (a network or object-store outage): a run that
+    meets it has failed (exit 1) and resumes once the store is back, unlike bad input (exit 2)."""
+
+
 class ChecksumError(StoreError):
     """An artifact's bytes do not match its recorded checksum."""
 
@@ -140,6 +145,52 @@ def write_json(root: str | Path, target: Path, obj: Any) -> None:
     write_file(root, target, (json.dumps(obj, sort_keys=True, indent=1) + "\n").encode())
 
 
+CHECKED = b"avi-orch-checked sha256:"  # a within-job checkpoint's first line: this, its body's SHA-256, "\n"
+_CHECKED_HEAD = len(CHECKED) + 64 + 1
+
+
+def write_checked(path: Path, write: Any) -> None:
+    """Write a within-job checkpoint whole or not at all, its body's SHA-256 on its first line, so a
+    flipped bit is found on read (``read_checked``). ``write(f)`` writes the body to a binary file."""
+    buffer = io.BytesIO()
+    write(buffer)
+    body = buffer.getbuffer()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")  # named for clean_tmp: <stem>.<pid>.tmp
+    try:
+        with open(tmp, "wb") as f:
+            f.write(CHECKED + hashlib.sha256(body).hexdigest().encode() + b"\n")
+            f.write(body)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)
+        if is_disk_full(exc):
+            raise DiskFull(f"writing the checkpoint {path.name}: {NO_SPACE}") from None
+        raise
+
+
+def checked_body(data: bytes) -> memoryview | None:
+    """A checkpoint's body if its checksum line matches it, else None (damaged, cut short, or not one)."""
+    head = data[:_CHECKED_HEAD]
+    if len(head) < _CHECKED_HEAD or not head.startswith(CHECKED) or not head.endswith(b"\n"):
+        return None
+    body = memoryview(data)[_CHECKED_HEAD:]
+    return body if hashlib.sha256(body).hexdigest().encode() == head[len(CHECKED):-1] else None
+
+
+def read_checked(path: Path) -> memoryview | None:
+    """The verified body of the checkpoint at ``path``; None when it is missing, a link, or fails its
+    checksum (a damaged one is removed: it only costs the work since its job started)."""
+    if not path.is_file() or path.is_symlink():
+        return None
+    body = checked_body(path.read_bytes())
+    if body is None:
+        path.unlink(missing_ok=True)
+    return body
+
+
 KEY = re.compile(r"[0-9a-f]{32}")
 KIND = re.compile(r"[a-z][a-z_]{0,31}")
 
@@ -163,9 +214,32 @@ def payload_path(root: str | Path, ref: ArtifactRef) -> Path:
     return Path(root) / ref.path
 
 
+def first_link(root: Path, path: Path) -> Path | None:
+    """The link that ``path`` (under ``root``) is or lies behind, nearest ``root``; None if there is none."""
+    try:
+        rel = path.relative_to(root)
+    except ValueError:
+        return path
+    here = root
+    for part in rel.parts:
+        here = here / part
+        if here.is_symlink():
+            return here
+    return None
+
+
+def through_link(root: Path, path: Path) -> bool:
+    """Whether ``path`` (under ``root``) is a link or lies behind one."""
+    return first_link(root, path) is not None
+
+
 def read_payload(root: str | Path, ref: ArtifactRef) -> pd.DataFrame | dict[str, Any]:
-    """Read and checksum-verify a payload. Torch files load with ``weights_only=True``."""
+    """Read and checksum-verify a payload. Torch files load with ``weights_only=True``; a payload behind
+    a symbolic link is never followed."""
     path = payload_path(root, ref)
+    if through_link(Path(root), path):
+        raise ChecksumError(f"artifact {ref.kind}/{ref.key} ({ref.path}) lies behind a symbolic link, which the "
+                            "store does not follow")
     try:
         data = path.read_bytes()
     except FileNotFoundError:

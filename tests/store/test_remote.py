@@ -139,6 +139,12 @@ def test_a_tiny_run_on_s3_gives_the_local_tables_and_another_machine_takes_the_s
     # the first machine's catalog no longer is the store's: it may not write until it rebuilds
     line = one_line_error(run_cli("run", TINY, "--store", url, "--catalog", one))
     assert "last written through another catalog" in line and "--rebuild" in line
+    # it may still be read, with one line saying it is out of date (issue 27, case 7)
+    old = run_cli("results", "--store", url, "--catalog", one)
+    assert old.returncode == 0 and "four-rooms-tiny" in old.stdout
+    assert "not the store's current one" in old.stderr and "--rebuild" in old.stderr
+    assert len(old.stderr.strip().splitlines()) == 1
+    assert "not the store's current one" not in run_cli("results", "--store", url, "--catalog", two).stderr
 
 
 def test_a_second_coordinator_is_refused_while_the_first_holds_the_lease(bucket, tmp_path, s3_env):

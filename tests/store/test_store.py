@@ -80,11 +80,14 @@ def test_clean_tmp_removes_only_dead_writers_files(tmp_path):
     store = Store(tmp_path)
     dead = subprocess.Popen(["true"])
     dead.wait()
-    (tmp_path / "tmp" / f"abc.{dead.pid}.1.parquet").write_bytes(b"half")
-    (tmp_path / "tmp" / f"abc.{os.getpid()}.2.parquet").write_bytes(b"in progress")
-    (tmp_path / "checkpoints" / f"key.{dead.pid}.tmp").write_bytes(b"half")
+    key = "ab" * 16  # the names the store's writers generate: only those are its to remove
+    (tmp_path / "tmp" / f"{key}.{dead.pid}.1.parquet").write_bytes(b"half")
+    (tmp_path / "tmp" / f"{key}.{os.getpid()}.2.parquet").write_bytes(b"in progress")
+    (tmp_path / "tmp" / f"notes.{dead.pid}.txt").write_bytes(b"someone else's")
+    (tmp_path / "checkpoints" / f"{key}.{dead.pid}.tmp").write_bytes(b"half")
     assert store.clean_tmp() == 2
-    assert [f.name for f in (tmp_path / "tmp").iterdir()] == [f"abc.{os.getpid()}.2.parquet"]
+    assert sorted(f.name for f in (tmp_path / "tmp").iterdir()) == [f"{key}.{os.getpid()}.2.parquet",
+                                                                    f"notes.{dead.pid}.txt"]
 
 
 def test_gc_lists_then_removes_unreferenced_artifacts(tmp_path):

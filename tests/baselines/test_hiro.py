@@ -44,7 +44,7 @@ def test_relabelling_finds_the_subgoal_the_low_level_was_following(agent):
     lengths[:4] = 3  # the episode ended 3 steps into the segment
     achieved = states[np.arange(b), lengths, :d] - states[:, 0, :d]
     goals_along = achieved[:, None] + states[:, :1, :d] - states[:, :c, :d]  # g_i = g_0 + s_0 - s_i
-    obs = np.concatenate([states[:, :c], goals_along], axis=-1)
+    obs = agent.lo_input(states[:, :c], goals_along)  # x, y zeroed (zero_position)
     with torch.no_grad():
         actions = agent.lo.actor(torch.from_numpy(obs.reshape(b * c, -1))).numpy().reshape(b, c, -1)
     actions[:4, 3:] = 99.0  # after the end: never compared

@@ -1,4 +1,5 @@
-"""Figures drawn from the store: learning curves and maps of regions, plans and trajectories.
+"""Figures drawn from the store (or from exported tables, bench/redraw.py): learning curves and maps of
+regions, plans and trajectories.
 
 Each function returns the numbers it drew (a DataFrame or a dict), so what a
 figure shows can be checked against the store's tables.
@@ -27,9 +28,27 @@ Y_COLUMNS = {"success": ("success_rate", "success rate"), "return": ("discounted
 BANDS = {"std": ("mean", 1.0), "paper": ("max", 0.5)}  # x over runs, band half-width in stds
 
 
+def evaluations(store: Store, runs: list[str]) -> pd.DataFrame:
+    """The evaluations table of ``runs`` with each run's ``task`` (name): what the curves are drawn from."""
+    ev = table(store, "evaluations")
+    ev = ev[ev.run.isin(runs)]
+    missing = sorted(set(runs) - set(ev.run))
+    if missing:
+        raise ValueError(f"no evaluations for run(s) {', '.join(missing)}; see 'avi-orch runs'")
+    tasks = table(store, "runs").set_index("run")["task"]
+    return ev.assign(task=ev.run.map(tasks))
+
+
 def curve_data(store: Store, runs: list[str], x: str = "samples", y: str = "success",
                bands: str = "std") -> pd.DataFrame:
-    """Per task and round: mean and std over the task's runs (seeds), truncated to the shortest run.
+    """Per task and round: mean and std over the task's runs (seeds), truncated to the shortest run
+    (``curves_of`` on the store's evaluations of ``runs``)."""
+    return curves_of(evaluations(store, runs), x, y, bands)
+
+
+def curves_of(ev: pd.DataFrame, x: str = "samples", y: str = "success", bands: str = "std") -> pd.DataFrame:
+    """Per task and round of an evaluations table with a ``task`` column (one curve per task, in order of
+    appearance): mean and std over the task's runs (seeds), truncated to the shortest run.
 
     A point (0, 0) is prepended to every curve, as in the paper's figures. ``bands``: ``"std"``, x is
     the mean over runs and the band mean ± std; ``"paper"``, as the paper draws them (facts §7.3), x is
@@ -38,13 +57,7 @@ def curve_data(store: Store, runs: list[str], x: str = "samples", y: str = "succ
     if bands not in BANDS:
         raise ValueError(f"bands: {bands!r} is not one of {', '.join(BANDS)}")
     x_of, width = BANDS[bands]
-    ev = table(store, "evaluations")
-    ev = ev[ev.run.isin(runs)]
-    missing = sorted(set(runs) - set(ev.run))
-    if missing:
-        raise ValueError(f"no evaluations for run(s) {', '.join(missing)}; see 'avi-orch runs'")
-    tasks = table(store, "runs").set_index("run")["task"]
-    ev = ev.assign(task=ev.run.map(tasks), minutes=ev.wall_seconds / 60.0)
+    ev = ev.assign(minutes=ev.wall_seconds / 60.0)
     ycol = Y_COLUMNS[y][0]
     rows = []
     for task, group in ev.groupby("task", sort=False):
@@ -62,7 +75,18 @@ def curve_data(store: Store, runs: list[str], x: str = "samples", y: str = "succ
 def plot_curves(store: Store, runs: list[str], out: str | Path, x: str = "samples", y: str = "success",
                 bands: str = "std") -> pd.DataFrame:
     """Learning curves: one line per task, the mean over its runs with a band (``curve_data``)."""
-    data = curve_data(store, runs, x, y, bands)
+    return draw_curves(curve_data(store, runs, x, y, bands), out, x, y, bands)
+
+
+def plot_curves_of(ev: pd.DataFrame, out: str | Path, x: str = "samples", y: str = "success",
+                   bands: str = "std") -> pd.DataFrame:
+    """``plot_curves`` from an evaluations table with a ``task`` column (no store: exported data)."""
+    return draw_curves(curves_of(ev, x, y, bands), out, x, y, bands)
+
+
+def draw_curves(data: pd.DataFrame, out: str | Path, x: str = "samples", y: str = "success",
+                bands: str = "std") -> pd.DataFrame:
+    """Draw ``curves_of``'s points to ``out``: one line per task with its band; returns ``data``."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for task, d in data.groupby("task", sort=False):
         line, = ax.plot(d.x, d.y_mean, marker="o", markersize=3, label=f"{task} ({d.n_runs.max()} runs)")
@@ -81,16 +105,19 @@ def plot_curves(store: Store, runs: list[str], out: str | Path, x: str = "sample
 
 
 def transfer_data(store: Store, learning_runs: list[str], transfer_runs: list[str], bands: str = "std") -> pd.DataFrame:
-    """Facts §7.3 (d): the first (up to 3) rounds of A-AVI learning a task, and the transfer: 0 at x = 0,
-    then flat at the mean success of the transfer runs (R-AVI with reused options) from their mean
-    sample count on, out to the learning curve's last x."""
-    learning = curve_data(store, learning_runs, "samples", "success", bands)
+    """Facts §7.3 (d): the first (up to 3) rounds of A-AVI learning a task, and the transfer
+    (``transfer_of`` on the store's evaluations)."""
+    return transfer_of(evaluations(store, learning_runs), evaluations(store, transfer_runs), bands)
+
+
+def transfer_of(learning_ev: pd.DataFrame, transfer_ev: pd.DataFrame, bands: str = "std") -> pd.DataFrame:
+    """Facts §7.3 (d): the first (up to 3) rounds of A-AVI learning a task (``learning_ev``, with a
+    ``task`` column), and the transfer (``transfer_ev``): 0 at x = 0, then flat at the mean success of
+    the transfer runs (R-AVI with reused options) from their mean sample count on, out to the learning
+    curve's last x."""
+    learning = curves_of(learning_ev, "samples", "success", bands)
     learning = learning[learning.iteration <= 3]
-    ev = table(store, "evaluations")
-    t = ev[ev.run.isin(transfer_runs)]
-    missing = sorted(set(transfer_runs) - set(t.run))
-    if missing:
-        raise ValueError(f"no evaluations for run(s) {', '.join(missing)}; see 'avi-orch runs'")
+    t = transfer_ev
     x_t, y_t = float(getattr(t.samples, BANDS[bands][0])()), float(t.success_rate.mean())
     band = BANDS[bands][1] * float(t.success_rate.std(ddof=0))
     x_end = max(float(learning.x.max()), x_t)
@@ -104,10 +131,15 @@ def transfer_data(store: Store, learning_runs: list[str], transfer_runs: list[st
 def plot_transfer(store: Store, learning_runs: list[str], transfer_runs: list[str], out: str | Path,
                   bands: str = "std") -> pd.DataFrame:
     """The transfer figure (``transfer_data``): success against samples."""
-    data = transfer_data(store, learning_runs, transfer_runs, bands)
+    return draw_transfer(transfer_data(store, learning_runs, transfer_runs, bands), out, len(learning_runs),
+                         len(transfer_runs))
+
+
+def draw_transfer(data: pd.DataFrame, out: str | Path, n_learning: int, n_transfer: int) -> pd.DataFrame:
+    """Draw ``transfer_of``'s points to ``out`` (the runs' counts label the curves); returns ``data``."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    labels = {"learning": f"A-AVI from scratch ({len(learning_runs)} runs)",
-              "transfer": f"R-AVI with reused options ({len(transfer_runs)} runs)"}
+    labels = {"learning": f"A-AVI from scratch ({n_learning} runs)",
+              "transfer": f"R-AVI with reused options ({n_transfer} runs)"}
     for curve, d in data.groupby("curve", sort=False):
         line, = ax.plot(d.x, d.y_mean, marker="o", markersize=3, label=labels[curve],
                         drawstyle="steps-post" if curve == "transfer" else "default")

@@ -11,6 +11,11 @@ Figures (each curve over the given seeds; each task is one sweep whose runs inte
 
     python bench/experiments.py --store artifacts --out artifacts/reports --seeds 0-1 --rounds 4 --iterations 100
     python bench/experiments.py --paper        # the paper's scale: 10 seeds, 30 rounds, ... (hours)
+    python bench/experiments.py ... --data docs/results/data [--tag 30r]   # also export each figure's runs
+
+With ``--data``, each figure's runs are exported (bench/export_results.py) as one experiment,
+``DATA/<figure>[-<tag>]/``, with the figures it draws in its meta.json, so ``python bench/redraw.py``
+redraws them without the store (docs/RESULTS.md, "Results as data").
 
 Runs are keyed like any other, so an interrupted call resumes (run it again) and figures that share a
 task share its runs by name.
@@ -23,8 +28,12 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pandas as pd
+
+if TYPE_CHECKING:
+    from avi_orch.store import Store
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = {
@@ -37,8 +46,11 @@ FIGURES = {
 }
 TIME_FIGURES = {"baselines-9rooms", "baselines-16rooms", "random-9rooms"}  # also drawn against minutes
 TRANSFER = ("nine_rooms", "nine_rooms_obstacle")  # options from, task re-planned
+# facts §7.3, §8.1, §9.1 (the code's 200 iterations). SpectRL per environment (facts §8.1, "Learner":
+# /work/shared/reference/avi-reference-facts.md): 9-Rooms 50,000 ARS iterations = 100 rounds × 500,
+# 16-Rooms 80,000 = 100 rounds × 800.
 PAPER = {"seeds": "0-9", "rounds": 30, "iterations": 200, "spectrl_rounds": 100, "spectrl_iterations": 500,
-         "hiro_rounds": 40, "hiro_steps": 50_000}  # facts §7.3, §8.1, §9.1 (the code's 200 iterations)
+         "spectrl_iterations_16rooms": 800, "hiro_rounds": 40, "hiro_steps": 50_000}
 
 
 def task_file(stem: str, out: Path) -> Path:
@@ -68,7 +80,8 @@ def _derived(out: Path, stem: str, text: str) -> Path:
 def budget(stem: str, args: argparse.Namespace) -> list[str]:
     """The ``--set`` overrides of a task's runs: each learner's own budget fields."""
     if stem.endswith("_spectrl"):
-        return [f"avi.rounds={args.spectrl_rounds}", f"learner.iterations={args.spectrl_iterations}"]
+        per_round = args.spectrl_iterations_16rooms if stem.startswith("sixteen_rooms") else None
+        return [f"avi.rounds={args.spectrl_rounds}", f"learner.iterations={per_round or args.spectrl_iterations}"]
     if stem.endswith(("_hiro", "_hiro_env")):
         return [f"avi.rounds={args.hiro_rounds}", f"learner.steps={args.hiro_steps}"]
     if stem == TRANSFER[1]:  # A-AVI from scratch on the re-planned task: its first rounds (facts §7.3 (d))
@@ -104,6 +117,25 @@ def transfer(options_runs: list[str], args: argparse.Namespace) -> list[str]:
     return names
 
 
+def export_figures(store: Store, figures: dict[str, list[str]], runs_of: dict[str, list[str]],
+                   transfer_runs: list[str], args: argparse.Namespace) -> None:
+    """Each figure's runs as one experiment under ``args.data`` (its meta.json lists the figure's PNGs)."""
+    from avi_orch.results_data import export
+
+    for fig, stems_ in figures.items():
+        name = f"{fig}-{args.tag}" if args.tag else fig
+        pngs = [{"file": f"{{experiment}}-{y}{'-minutes' if x == 'minutes' else ''}.png", "x": x, "y": y,
+                 "bands": args.bands} for x in (("samples", "minutes") if fig in TIME_FIGURES else ("samples",))
+                for y in ("success", "return")]
+        export(store, [r for s in stems_ for r in runs_of[s]], Path(args.data) / name, name, pngs, ROOT)
+        print(f"exported {fig} to {Path(args.data) / name}")
+    if transfer_runs:
+        name = f"transfer-9rooms-obstacle-{args.tag}" if args.tag else "transfer-9rooms-obstacle"
+        export(store, runs_of[TRANSFER[1]] + transfer_runs, Path(args.data) / name, name,
+               [{"file": "{experiment}.png", "kind": "transfer", "bands": args.bands}], ROOT)
+        print(f"exported the transfer to {Path(args.data) / name}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", default="artifacts")
@@ -113,6 +145,8 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=100, help="ARS iterations per option (flat: policy) per round")
     ap.add_argument("--spectrl-rounds", type=int, default=4)
     ap.add_argument("--spectrl-iterations", type=int, default=500, help="SpectRL's ARS iterations per round")
+    ap.add_argument("--spectrl-iterations-16rooms", type=int, default=None,
+                    help="16-Rooms SpectRL's ARS iterations per round (default: --spectrl-iterations)")
     ap.add_argument("--hiro-rounds", type=int, default=4)
     ap.add_argument("--hiro-steps", type=int, default=20_000, help="HIRO's env steps per round")
     ap.add_argument("--workers", type=int, default=None)
@@ -121,6 +155,9 @@ def main() -> None:
         f"--{k.replace('_', '-')} {v}" for k, v in PAPER.items()) + " (hours; resumable)")
     ap.add_argument("--bands", choices=["std", "paper"], default="std",
                     help="std: mean ± std over seeds; paper: x the max over seeds, mean ± 0.5 std")
+    ap.add_argument("--data", default="", help="export each figure's runs to DATA/<figure>[-<tag>]/ (e.g. "
+                    "docs/results/data; bench/redraw.py redraws them)")
+    ap.add_argument("--tag", default="", help="with --data: a suffix of each experiment's name, e.g. 30r")
     args = ap.parse_args()
     if args.paper:
         for k, v in PAPER.items():
@@ -171,7 +208,8 @@ def main() -> None:
     summary = pd.DataFrame(rows)
     lines = [f"# Rooms experiments (seeds {args.seeds}; A-AVI, ablation, regions, flat: {args.rounds} rounds × "
              f"{args.iterations} ARS iterations; SpectRL: {args.spectrl_rounds} × {args.spectrl_iterations} "
-             f"iterations; HIRO: {args.hiro_rounds} × {args.hiro_steps:,} steps)", "", markdown_table(summary), ""]
+             + (f"(16-Rooms × {args.spectrl_iterations_16rooms}) " if args.spectrl_iterations_16rooms else "")
+             + f"iterations; HIRO: {args.hiro_rounds} × {args.hiro_steps:,} steps)", "", markdown_table(summary), ""]
     for fig, stems_ in figures.items():
         runs = [r for s in stems_ for r in runs_of[s]]
         for x in ("samples", "minutes") if fig in TIME_FIGURES else ("samples",):
@@ -184,6 +222,8 @@ def main() -> None:
         plot_transfer(store, runs_of[TRANSFER[1]], transfer_runs, png, args.bands)
         lines.append(f"![transfer]({png.name})")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
+    if args.data:
+        export_figures(store, figures, runs_of, transfer_runs, args)
     print("\n".join(lines[:3 + len(summary) + 2]))
     print(f"wrote {out}/summary.md and {sum(1 for line in lines if line.startswith('!['))} figures")
 

@@ -1,0 +1,282 @@
+"""Results as data: a store's runs exported as small CSV tables that live in the repository, and the
+figures and summary tables redrawn from them without the store (docs/RESULTS.md, "Results as data").
+
+An experiment's folder (``docs/results/data/<experiment>/``) holds
+
+* ``evaluations.csv``: the evaluations table (docs/TABLES.md) of its runs, with each run's task,
+  algorithm and seed; one row per run and round (``iteration``);
+* ``training.csv``: the training table summarised per run, round and edge (ARS iterations or TD3
+  episodes, samples, the last and best success, the last distance), never per iteration;
+* ``runs.csv``: run, task, seed, algorithm, status, task_hash, created, options_from;
+* ``meta.json``: per run, the code that exported it (git commit, dirty tree, date, machine); per
+  task, its resolved settings and stored TOML text; and the figures the experiment draws.
+
+No payload (policies, replay buffers, distributions) is exported. Exporting merges: a run exported
+again replaces its own rows and every other run's rows stay, so seeds run on different machines add
+up in one folder. Rows are sorted and floats written with ``FLOAT_FORMAT``, so exporting the same
+runs again gives byte-identical CSVs; every file is written to a temporary file and renamed.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import platform
+import subprocess
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from avi_orch.store import Store
+from avi_orch.tables import table
+
+FLOAT_FORMAT = "%.12g"  # 12 significant digits: compact, and a CSV read back writes the same bytes
+KEYS = {"evaluations": ["run", "iteration"], "training": ["run", "round", "edge"], "runs": ["run"]}
+FIRST = {  # leading columns of each file, in this order; the others follow sorted by name
+    "evaluations": ["run", "task", "algorithm", "seed", "iteration", "samples", "success_rate",
+                    "discounted_return", "wall_seconds"],
+    "training": ["run", "round", "edge", "iterations", "episodes", "samples", "success_last", "success_best",
+                 "distance_last"],
+    "runs": ["run", "task", "seed", "algorithm", "status", "task_hash", "created", "options_from"],
+}
+STRINGS = ["run", "task", "algorithm", "edge", "plan", "status", "task_hash", "created", "options_from"]
+DEFAULT_FIGURES: list[dict[str, str]] = [
+    {"file": f"{{experiment}}-{y}{'-minutes' if x == 'minutes' else ''}.png", "x": x, "y": y}
+    for x in ("samples", "minutes") for y in ("success", "return")]
+
+
+def select_runs(store: Store, patterns: Iterable[str]) -> list[str]:
+    """Run names: each pattern is a run's name, or a glob (``nine-rooms-*``) over the store's runs."""
+    from fnmatch import fnmatchcase
+
+    names = table(store, "runs").run.tolist()
+    chosen: list[str] = []
+    for pattern in patterns:
+        hits = [n for n in names if fnmatchcase(n, pattern)] if any(c in pattern for c in "*?[") else \
+            [pattern] if pattern in names else []
+        if not hits:
+            raise ValueError(f"no run matches {pattern!r}; see 'avi-orch runs'")
+        chosen += [h for h in hits if h not in chosen]
+    return chosen
+
+
+def _task_of(text: str, run: str) -> Any:
+    from avi_orch.task import parse_task
+
+    return parse_task(text, f"{run}/task.toml")
+
+
+def store_tables(store: Store, runs: list[str]) -> dict[str, pd.DataFrame]:
+    """The three tables of ``runs`` as they are exported (before sorting and formatting)."""
+    all_runs = table(store, "runs").set_index("run")
+    infos = {}
+    for run in runs:
+        info = store.run_info(run)
+        if info is None:
+            raise ValueError(f"no run named {run!r}; see 'avi-orch runs'")
+        infos[run] = info
+    tasks = {run: _task_of(info["task"], run) for run, info in infos.items()}
+    runs_df = pd.DataFrame([{
+        "run": run, "task": info["task_name"], "seed": int(info["seed"]), "algorithm": tasks[run].algorithm,
+        "status": info["status"], "task_hash": info["task_hash"], "created": str(all_runs.loc[run, "created"]),
+        "options_from": json.loads(info["options_from"])["run"] if info["options_from"] else ""}
+        for run, info in infos.items()])
+    ev = table(store, "evaluations")
+    ev = ev[ev.run.isin(runs)].copy()
+    by_run = runs_df.set_index("run")
+    for col in ("task", "algorithm", "seed"):
+        ev[col] = ev.run.map(by_run[col])
+    training = table(store, "training")
+    return {"evaluations": ev, "training": training_summary(training[training.run.isin(runs)]), "runs": runs_df}
+
+
+def training_summary(training: pd.DataFrame) -> pd.DataFrame:
+    """Per run, round and edge: ARS ``iterations`` or TD3 ``episodes`` (rows of the training table),
+    ``samples`` (ARS samples or TD3 steps, summed over the round's chunks), the last and the best
+    ``success`` and the last ``distance`` (where the learner records them)."""
+    if training.empty or "edge" not in training:
+        return pd.DataFrame(columns=FIRST["training"])
+    chunk = "chunk" if "chunk" in training else None
+    rows = []
+    for (run, rnd, edge), g in training.groupby(["run", "round", "edge"], sort=True):
+        row: dict[str, Any] = {"run": run, "round": int(rnd), "edge": edge}
+        ars = "iteration" in g and g["iteration"].notna().any()
+        g = g[g["iteration"].notna()] if ars else g
+        row["iterations" if ars else "episodes"] = len(g)
+        count = "samples" if ars else "steps"
+        if count in g:
+            parts = g.groupby(chunk)[count].max() if chunk and g[chunk].notna().any() else g[count].iloc[-1:]
+            row["samples"] = int(parts.sum())
+        order = [c for c in (chunk, "iteration" if ars else "episode") if c and c in g]
+        last = g.sort_values(order).iloc[-1] if order else g.iloc[-1]
+        if "success" in g:
+            row["success_last"], row["success_best"] = float(last["success"]), float(g["success"].max())
+        if "distance" in g:
+            row["distance_last"] = float(last["distance"])
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _ordered(df: pd.DataFrame, name: str) -> pd.DataFrame:
+    first = [c for c in FIRST[name] if c in df]
+    df = df[first + sorted(c for c in df if c not in first)]
+    return df.sort_values(KEYS[name], kind="mergesort").reset_index(drop=True)
+
+
+def _read_csv(path: Path) -> pd.DataFrame:
+    if not path.exists():
+        return pd.DataFrame()
+    head = pd.read_csv(path, nrows=0).columns
+    return pd.read_csv(path, dtype={c: str for c in STRINGS if c in head}, keep_default_na=False,
+                       na_values={c: [""] for c in head if c not in STRINGS})
+
+
+def read_experiment(folder: str | Path) -> dict[str, Any]:
+    """An experiment folder's tables (``evaluations``, ``training``, ``runs``) and its ``meta``."""
+    folder = Path(folder)
+    out: dict[str, Any] = {name: _read_csv(folder / f"{name}.csv") for name in KEYS}
+    meta = folder / "meta.json"
+    out["meta"] = json.loads(meta.read_text()) if meta.exists() else {}
+    return out
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _csv_text(df: pd.DataFrame) -> str:
+    return df.to_csv(index=False, float_format=FLOAT_FORMAT, lineterminator="\n")
+
+
+def code_version(repo: str | Path) -> dict[str, Any]:
+    """The code that exports: ``git rev-parse HEAD`` of ``repo``, whether its tree is dirty, the date
+    and the machine."""
+    def git(*args: str) -> str | None:
+        try:
+            return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, check=True,
+                                  timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return None
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": git("rev-parse", "HEAD"), "dirty": None if status is None else bool(status),
+            "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"), "nproc": os.cpu_count(),
+            "platform": platform.platform(), "python": platform.python_version()}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
+
+def export(store: Store, runs: list[str], folder: str | Path, experiment: str | None = None,
+           figures: list[dict[str, Any]] | None = None, repo: str | Path | None = None) -> Path:
+    """Export ``runs`` of ``store`` into ``folder`` (the experiment's folder, made if missing), merged
+    with what it holds: rows of ``runs`` are replaced, other runs' rows kept. ``figures``: the figure
+    list of meta.json (kept as it is when None; ``DEFAULT_FIGURES`` in a new folder). ``repo``: the
+    checkout whose commit is recorded (default: this package's)."""
+    if not runs:
+        raise ValueError("no runs to export")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    experiment = experiment or folder.name
+    new = store_tables(store, runs)
+    old = read_experiment(folder)
+    for name in KEYS:
+        kept = old[name][~old[name].run.isin(runs)] if len(old[name]) else old[name]
+        frames = [f for f in (kept, new[name]) if len(f)]
+        merged = pd.concat(frames, ignore_index=True) if frames else new[name]
+        _write_atomic(folder / f"{name}.csv", _csv_text(_ordered(merged, name)))
+    meta = old["meta"] or {"experiment": experiment, "figures": DEFAULT_FIGURES, "exports": {}, "tasks": {}}
+    meta["experiment"] = experiment
+    if figures is not None:
+        meta["figures"] = figures
+    version = code_version(repo or Path(__file__).resolve().parents[1])
+    for run in runs:
+        info = store.run_info(run)
+        assert info is not None
+        task = _task_of(info["task"], run)
+        settings = {k: v for k, v in task.resolved().items() if k != "seed"}
+        meta["exports"][run] = version
+        entry = {"settings": _jsonable(settings), "toml": info["task"]}
+        same = meta["tasks"].get(task.name)
+        if same is not None and same["settings"] != entry["settings"]:  # another budget: keep both
+            meta["tasks"][f"{task.name}@{info['task_hash']}"] = entry
+        else:
+            meta["tasks"][task.name] = entry
+    meta["exports"] = dict(sorted(meta["exports"].items()))
+    meta["tasks"] = dict(sorted(meta["tasks"].items()))
+    _write_atomic(folder / "meta.json", json.dumps(meta, indent=1, sort_keys=False) + "\n")
+    return folder
+
+
+def labelled(data: dict[str, Any]) -> pd.DataFrame:
+    """The experiment's evaluations with a ``task`` column that names each curve: the task, and for a
+    transfer run (options from another run) the task with ``(R-AVI, reused options)``."""
+    ev = data["evaluations"].copy()
+    runs = data["runs"].set_index("run") if len(data["runs"]) else pd.DataFrame()
+    transfer = ev.run.map(runs["options_from"]).fillna("") != "" if len(runs) else pd.Series(False, index=ev.index)
+    ev["task"] = ev["task"].where(~transfer, ev["task"] + " (R-AVI, reused options)")
+    return ev
+
+
+def summary(ev: pd.DataFrame, threshold: float = 0.9) -> pd.DataFrame:
+    """Per curve (``task``): seeds, the final success (each run's last round) mean ± std, and the mean
+    samples at which a run first reached ``threshold`` success, with how many runs did."""
+    rows = []
+    for task, g in ev.groupby("task", sort=False):
+        g = g.sort_values(["run", "iteration"])
+        final = g.groupby("run").success_rate.last()
+        reached = g[g.success_rate >= threshold].groupby("run").samples.min()
+        rows.append({"method": task, "seeds": int(g.run.nunique()),
+                     "final success (mean ± std)": f"{final.mean():.3f} ± {final.std(ddof=0):.3f}",
+                     f"samples to success ≥ {threshold:g} (mean, n reached)":
+                         f"{reached.mean():,.0f} ({len(reached)}/{len(final)})" if len(reached)
+                         else f"— (0/{len(final)})"})
+    return pd.DataFrame(rows)
+
+
+def redraw(folder: str | Path, out: str | Path) -> tuple[list[Path], pd.DataFrame]:
+    """The figures meta.json lists for the experiment in ``folder``, written to ``out``, and its
+    summary table. A figure is ``{"file", "x": samples|minutes, "y": success|return, "bands"}`` or
+    ``{"file", "kind": "transfer"}`` (learning runs against transfer runs); ``{experiment}`` in a
+    file name is the experiment's name."""
+    from avi_orch.figures import draw_transfer, plot_curves_of, transfer_of
+
+    folder, out = Path(folder), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = read_experiment(folder)
+    if data["evaluations"].empty:
+        raise ValueError(f"{folder}: no evaluations.csv rows")
+    experiment = data["meta"].get("experiment", folder.name)
+    ev = labelled(data)
+    written = []
+    for fig in data["meta"].get("figures", DEFAULT_FIGURES):
+        png = out / fig["file"].format(experiment=experiment)
+        bands = fig.get("bands", "std")
+        if fig.get("kind") == "transfer":
+            transfer = ev.task.str.endswith("(R-AVI, reused options)")
+            learning, moved = ev[~transfer], ev[transfer]
+            draw_transfer(transfer_of(learning, moved, bands), png, learning.run.nunique(), moved.run.nunique())
+        else:
+            plot_curves_of(ev, png, fig.get("x", "samples"), fig.get("y", "success"), bands)
+        written.append(png)
+    return written, summary(ev)

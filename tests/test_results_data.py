@@ -1,0 +1,148 @@
+"""Results as data: a store's runs exported as CSVs equal its tables, merge, and redraw without the store."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from avi_orch import open_store
+from avi_orch.cli import main
+from avi_orch.figures import curve_data, curves_of
+from avi_orch.results_data import export, labelled, read_experiment, select_runs
+
+from .conftest import JOBS
+
+ROOT = Path(__file__).resolve().parents[1]
+RUNS = ["four-rooms-tiny", "four-rooms-tiny-seed1"]
+FILES = {"evaluations.csv", "training.csv", "runs.csv", "meta.json"}
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("results-data")
+    task = root / "tiny.toml"
+    text = (JOBS / "four_rooms_tiny.toml").read_text()
+    assert "rounds = 3" in text
+    task.write_text(text.replace("rounds = 3", "rounds = 2", 1))
+    runner = CliRunner()
+    for seed in (0, 1):
+        res = runner.invoke(main, ["run", str(task), "--store", str(root / "store"), "--workers", "0",
+                                   "--seed", str(seed)])
+        assert res.exit_code == 0, res.output
+    return root / "store"
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_exported_csvs_are_the_store_tables(tiny_store: Path, tmp_path: Path) -> None:
+    store = open_store(tiny_store, readonly=True)
+    assert select_runs(store, ["four-rooms-tiny*"]) == RUNS
+    folder = export(store, RUNS, tmp_path / "tiny", repo=ROOT)
+    assert {p.name for p in folder.iterdir()} == FILES  # no temporary file left behind
+    data = read_experiment(folder)
+
+    ev = store.table("evaluations")
+    ev = ev[ev.run.isin(RUNS)].sort_values(["run", "iteration"]).reset_index(drop=True)
+    got = data["evaluations"]
+    assert got[["run", "iteration"]].values.tolist() == ev[["run", "iteration"]].values.tolist()
+    assert len(got) == 4 and got.samples.tolist() == ev.samples.tolist()
+    for col in ("success_rate", "discounted_return", "wall_seconds", "crash_rate", "estimated_value"):
+        np.testing.assert_allclose(got[col], ev[col], rtol=1e-10, err_msg=col)
+    assert got.plan.tolist() == ev.plan.tolist()
+    assert got.seed.tolist() == [0, 0, 1, 1] and set(got.task) == {"four-rooms-tiny"} and set(got.algorithm) == {
+        "a-avi"}
+
+    tr = store.table("training")
+    tr = tr[tr.run.isin(RUNS)]
+    want = tr.sort_values(["run", "round", "edge", "iteration"]).groupby(["run", "round", "edge"]).agg(
+        iterations=("iteration", "size"), samples=("samples", "max"), success_last=("success", "last"),
+        success_best=("success", "max"), distance_last=("distance", "last")).reset_index()
+    summary = data["training"]
+    assert len(summary) == 2 * 2 * 3  # runs × rounds × edges, not one row per iteration
+    pd.testing.assert_frame_equal(summary[want.columns], want, check_dtype=False, rtol=1e-10)
+
+    runs = data["runs"].set_index("run")
+    for run in RUNS:
+        info = store.run_info(run)
+        assert info is not None
+        assert runs.loc[run, "task_hash"] == info["task_hash"] and runs.loc[run, "seed"] == info["seed"]
+        assert runs.loc[run, "status"] == "done" and runs.loc[run, "algorithm"] == "a-avi"
+    meta = json.loads((folder / "meta.json").read_text())
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout
+    assert {meta["exports"][r]["commit"] for r in RUNS} == {head.strip()}
+    assert meta["tasks"]["four-rooms-tiny"]["settings"]["avi"]["rounds"] == 2
+    assert "rounds = 2" in meta["tasks"]["four-rooms-tiny"]["toml"]
+    assert "replay" not in json.dumps(meta) and "s0" not in got  # no payloads, no distributions
+
+    # the curves redrawn from the CSVs are the curves drawn from the store
+    for x, y in (("samples", "success"), ("minutes", "return")):
+        pd.testing.assert_frame_equal(curves_of(labelled(data), x, y), curve_data(store, RUNS, x, y), rtol=1e-10)
+
+
+def test_export_is_byte_identical_and_merges_runs(tiny_store: Path, tmp_path: Path) -> None:
+    store = open_store(tiny_store, readonly=True)
+    merged = tmp_path / "merged"
+    export(store, RUNS[:1], merged)
+    assert read_experiment(merged)["evaluations"].run.unique().tolist() == RUNS[:1]
+    export(store, RUNS[1:], merged)  # another seed, another day: added to the folder
+    first = snapshot(merged)
+    assert read_experiment(merged)["evaluations"].run.unique().tolist() == RUNS
+    export(store, RUNS[:1], merged)  # a run exported again replaces its own rows
+    again = snapshot(merged)
+    csvs = [n for n in first if n.endswith(".csv")]
+    assert {n: again[n] for n in csvs} == {n: first[n] for n in csvs}
+    export(store, RUNS, tmp_path / "once")
+    once = snapshot(tmp_path / "once")
+    assert {n: once[n] for n in csvs} == {n: first[n] for n in csvs}  # merged = exported at once
+    assert len(read_experiment(merged)["training"]) == 12
+
+
+def test_redraw_needs_no_store(tiny_store: Path, tmp_path: Path) -> None:
+    store = open_store(tiny_store, readonly=True)
+    data = tmp_path / "data"
+    export(store, RUNS, data / "tiny")
+    ev = store.table("evaluations")
+    final = ev[ev.run.isin(RUNS)].sort_values("iteration").groupby("run").success_rate.last()
+    del store
+    moved = tmp_path / "store-gone"
+    shutil.move(tiny_store, moved)  # the store is gone while redrawing
+    try:
+        out = subprocess.run([sys.executable, str(ROOT / "bench" / "redraw.py"), "--data", str(data), "--out",
+                              str(tmp_path / "figs")], capture_output=True, text=True, timeout=120)
+    finally:
+        shutil.move(moved, tiny_store)
+    assert out.returncode == 0, out.stderr
+    pngs = sorted(p.name for p in (tmp_path / "figs").iterdir())
+    assert pngs == sorted(f"tiny-{y}{m}.png" for y in ("success", "return") for m in ("", "-minutes"))
+    for png in pngs:
+        img = mpimg.imread(tmp_path / "figs" / png)
+        assert img.std() > 0.05 and img.shape[0] > 300
+    row = f"| four-rooms-tiny | 2 | {final.mean():.3f} ± {final.std(ddof=0):.3f} |"
+    assert row in out.stdout, out.stdout
+
+
+def test_paper_preset_gives_spectrl_its_iterations_per_environment() -> None:
+    spec = importlib.util.spec_from_file_location("experiments", ROOT / "bench" / "experiments.py")
+    assert spec is not None and spec.loader is not None
+    experiments = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(experiments)
+    args = type("Args", (), {})()
+    for k, v in experiments.PAPER.items():
+        setattr(args, k, v)
+    total = {}
+    for stem in ("nine_rooms_spectrl", "sixteen_rooms_spectrl"):
+        sets = dict(o.split("=") for o in experiments.budget(stem, args))
+        total[stem] = int(sets["avi.rounds"]) * int(sets["learner.iterations"])
+    assert total == {"nine_rooms_spectrl": 50_000, "sixteen_rooms_spectrl": 80_000}  # facts §8.1

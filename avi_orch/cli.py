@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -533,5 +535,30 @@ def fsck(store_path: str, rebuild: bool, yes: bool) -> None:
     sys.exit(0 if report.clean else 1)
 
 
+# Commands that run no jobs leave without the interpreter's teardown once all is written and flushed:
+# there pyarrow's thread pool can abort a finished process ("terminate called without an active
+# exception", exit -6; apache/arrow#34314). Commands that run jobs exit normally, so their pools end cleanly.
+QUICK = frozenset({"runs", "status", "results", "export", "gc", "fsck", "check", "plot", "show"})
+
+
+def entry() -> NoReturn:
+    """The ``avi-orch`` console script (``main`` is the click group, for ``CliRunner`` and embedding)."""
+    try:
+        main()
+        code: object = 0
+    except SystemExit as exc:
+        code = exc.code
+    status = code if isinstance(code, int) else 0 if code is None else 1
+    if next((a for a in sys.argv[1:] if not a.startswith("-")), None) in QUICK:
+        logging.shutdown()
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except BrokenPipeError:  # `avi-orch results | head`: the reader has all it wanted
+            pass
+        os._exit(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    main()
+    entry()

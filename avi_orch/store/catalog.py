@@ -703,7 +703,7 @@ class Store:
         tables = []
         for f in files:
             try:
-                tables.append(pq.read_table(f))
+                tables.append(pq.read_table(f, use_threads=False))
             except (OSError, pa.ArrowException) as exc:  # cut short by a crash or damaged: the rest still counts
                 name = getattr(f, "name", "a job-log file")
                 logging.getLogger("avi_orch").warning("skipping the unreadable job-log file %s (%s); 'avi-orch fsck "
@@ -712,7 +712,7 @@ class Store:
         if not tables:
             return pd.DataFrame(columns=["run", "key", "kind", "edge", "round", "status", "attempt", "start",
                                          "end", "seconds", "samples", "worker_pid", "error"])
-        df = pa.concat_tables(tables).to_pandas()
+        df = pa.concat_tables(tables).to_pandas(use_threads=False)
         return df.sort_values(["start", "run"], ignore_index=True)
 
 

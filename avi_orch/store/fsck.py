@@ -408,7 +408,7 @@ def job_log_refs(at: Where, name: str) -> dict[tuple[str, str, str, int], dict[s
         pass
     for rel in at.objects.list(f"runs/{name}/jobs/*.parquet"):
         try:
-            rows = pq.read_table(io.BytesIO(at.objects.read(rel))).to_pylist()
+            rows = pq.read_table(io.BytesIO(at.objects.read(rel)), use_threads=False).to_pylist()
         except (OSError, pa.ArrowException):
             continue
         for row in rows:
@@ -487,7 +487,7 @@ def unreadable_job_logs(at: Where) -> list[str]:
     bad = []
     for rel in at.objects.list("runs/*/jobs/*.parquet"):
         try:
-            pq.read_table(io.BytesIO(at.objects.read(rel)))
+            pq.read_table(io.BytesIO(at.objects.read(rel)), use_threads=False)
         except (OSError, pa.ArrowException):
             bad.append(rel)
     return bad

@@ -255,7 +255,9 @@ def read_payload(root: str | Path, ref: ArtifactRef) -> pd.DataFrame | dict[str,
 
 def _decode(data: bytes, ref: ArtifactRef) -> pd.DataFrame | dict[str, Any]:
     if ref.format == "parquet":
-        return pq.read_table(io.BytesIO(data)).to_pandas()
+        # payloads are small: Arrow's thread pool buys nothing, and its teardown at exit can abort the
+        # process after all was written (apache/arrow#34314)
+        return pq.read_table(io.BytesIO(data), use_threads=False).to_pandas(use_threads=False)
     if ref.format == "npz":
         with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
             return Arrays(arrays)

@@ -150,6 +150,7 @@ def _write_atomic(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w", newline="") as f:
             f.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; these files are the repository's
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -22,6 +22,7 @@ __all__ = ["MARKER", "PARTS", "claim", "contents", "is_store", "mark", "own_tmp"
 MARKER = "avi-orch-store.json"  # written when the store is made; what says "this folder is a store"
 PARTS = ("objects", "runs", "tmp", "quarantine", "checkpoints", "progress")  # the store's own folders
 CATALOG_FOLDER_FILES = ("store.json",)  # what a remote store's catalog folder may hold before its catalog
+PLACEHOLDERS = ("README.md", ".gitignore", ".gitkeep")  # what keeps an empty folder in git (the repo's artifacts/)
 
 # The temporary names the store's writers generate, each with its writer's pid (what decides "stale"):
 #   tmp/<key>.<pid>.<ns><ext>  payloads           tmp/manifest.<pid>.<ns>.tmp   manifests
@@ -58,9 +59,10 @@ def _has_manifest(root: Path) -> bool:
 
 
 def claim(root: Path, allowed: tuple[str, ...] = ()) -> None:
-    """Make ``root`` a store: refused unless it is new, empty (but for ``allowed`` names) or already a store."""
+    """Make ``root`` a store: refused unless it is new, empty (but for ``allowed`` names and placeholders such as
+    a README) or already a store; the store never deletes a placeholder."""
     if root.is_dir() and not is_store(root):
-        strangers = sorted(p.name for p in root.iterdir() if p.name not in (*allowed, MARKER))
+        strangers = sorted(p.name for p in root.iterdir() if p.name not in (*allowed, *PLACEHOLDERS, MARKER))
         if strangers:
             shown = ", ".join(strangers[:3]) + (" ..." if len(strangers) > 3 else "")
             raise StoreError(f"--store {root}: the folder is not empty ({shown}) and is not an avi-orch store "

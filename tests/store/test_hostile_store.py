@@ -99,11 +99,15 @@ def test_1_a_store_removes_only_the_temporary_files_it_names_itself(store):
     assert (store / "checkpoints" / "my-model.999999.tmp").exists()
 
 
-def test_1_an_empty_folder_becomes_a_store_and_the_repo_default_is_one(tmp_path):
+def test_1_an_empty_folder_becomes_a_store_and_so_does_the_repos_default(tmp_path):
     (tmp_path / "empty").mkdir()
     open_store(tmp_path / "empty", create=True).close()
     assert (tmp_path / "empty" / MARKER).is_file()
-    assert (Path(__file__).resolve().parents[2] / "artifacts" / MARKER).is_file()  # `make pipeline`'s store
+    default = tmp_path / "artifacts"  # `make pipeline`'s store as a clone has it: a README only
+    shutil.copytree(Path(__file__).resolve().parents[2] / "artifacts", default)
+    assert sorted(p.name for p in default.iterdir()) == ["README.md"]
+    open_store(default, create=True).close()
+    assert (default / MARKER).is_file() and (default / "README.md").is_file()
 
 
 @pytest.mark.parametrize("command", [("resume", RUN), ("fsck", "--yes"), ("gc", "--yes"), ("fsck", "--rebuild")])

@@ -108,6 +108,8 @@ class HIROConfig:
                                  choices=("uniform", "fixed"))
     initial_episodes: int = setting(5, "First round only: counted episodes of the initial policy before any "
                                        "update (the reference's 5).", ge=0, le=MAX_STEPS)
+    engine: str = setting("torch", "Both levels' TD3 update: torch, or compiled (numba; several times faster at "
+                                   "the rooms' 30-30; learner.engine of td3).", choices=("torch", "compiled"))
     output_init: float = setting(0.003, "Actor and critic output layers start uniform in ±this (the reference's "
                                         "0.003); 0: PyTorch's default.", ge=0)
 
@@ -210,7 +212,7 @@ class Agent:
         self.lo_worst = self.hi_worst - float(np.linalg.norm(self.subgoal_bound))
         base = TD3Config(hidden=cfg.hidden, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr, gamma=cfg.gamma,
                          tau=cfg.tau, target_every=2, actor_every=cfg.actor_every, batch_size=cfg.batch_size,
-                         buffer_size=cfg.buffer_size, timeout_terminal=False)
+                         buffer_size=cfg.buffer_size, timeout_terminal=False, engine=cfg.engine)
         lo_scale = float(self.action_bound.min()) if cfg.target_noise_scale == "bound" else 1.0
         hi_scale = float(self.subgoal_bound.min()) if cfg.target_noise_scale == "bound" else 1.0  # ant: bounds differ
         lo_cfg = replace(base, exploration_std=cfg.action_noise, target_noise=cfg.target_noise * lo_scale,
@@ -222,6 +224,8 @@ class Agent:
         if cfg.output_init > 0:
             init_output_layers(self.lo, cfg.output_init)
             init_output_layers(self.hi, cfg.output_init)
+            self.lo.reload()
+            self.hi.reload()
         self.hi.buffer = SubgoalBuffer(cfg.subgoal_every, cfg.buffer_size, self.relabel if cfg.relabel else None,
                                        hi_dim, goal_dim, obs_dim, act_dim)
 
@@ -250,8 +254,7 @@ class Agent:
         g = cands[:, :, None, :] + (states[:, None, :1, :d] - states[:, None, :c, :d])  # (b, k, c, d)
         seen = np.broadcast_to(states[:, None, :c], (b, k, c, states.shape[-1]))
         obs = self.lo_input(seen, g).reshape(-1, states.shape[-1] + d)
-        with torch.no_grad():
-            pred = self.lo.actor(torch.from_numpy(obs.astype(np.float32))).numpy().reshape(b, k, c, -1)
+        pred = self.lo.policy(obs).reshape(b, k, c, -1)
         err = (((pred - actions[:, None]) / self.action_bound) ** 2).sum(-1)  # (b, k, c)
         mask = np.arange(c)[None, None, :] < lengths[:, None, None]
         best = np.argmax(-(err * mask).sum(-1), axis=1)

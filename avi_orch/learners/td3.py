@@ -60,6 +60,7 @@ from avi_orch.learners.base import (
     save_atomically,
 )
 from avi_orch.learners.policy import MAX_WIDTH, network_size
+from avi_orch.learners.td3_kernels import CompiledTD3
 
 # Upper bounds (far above any sane setting; the memory estimate checks what the accepted values allocate).
 MAX_BUFFER = 100_000_000
@@ -97,10 +98,18 @@ class TD3Config:
         "none", "none: the raw observation (the reference); running: each dimension standardised by the "
                 "running mean and variance of the observations trained on, clipped at ±10 (RunningNormalizer).",
         choices=("none", "running"))
+    engine: str = setting("torch", "torch: the update in torch (hand-written gradients; best for wide networks, "
+                                   "the ant's 300-300); compiled: the whole update as one numba kernel "
+                                   "(td3_kernels: for small networks such as the rooms' 30-30, several times "
+                                   "faster; its random draws come from the learner's numpy RNG).",
+                          choices=("torch", "compiled"))
     push_penalty: float = setting(10.0, "AntPush only: subtracted from the reward while the block's y "
                                         "displacement exceeds 0.01 (§3.2).", ge=0)
 
     def check(self) -> str | None:
+        if self.engine == "compiled" and self.observation_normalization != "none":
+            return ('engine: "compiled" trains on raw observations; set learner.observation_normalization = '
+                    '"none" or learner.engine = "torch"')
         if self.train_every > self.steps:  # a round's step counter starts at 0: it would never reach a train step
             return (f"train_every: must be <= learner.steps ({self.steps}) (got {self.train_every}); a round of "
                     "fewer counted steps never trains")
@@ -386,6 +395,13 @@ class TD3:
         self.train_steps = 0
         self._backprop = _Backprop(self.actor, self.critics)
         self.normalizer = RunningNormalizer(obs_dim) if config.observation_normalization == "running" else None
+        self.compiled = CompiledTD3(self) if config.engine == "compiled" else None
+
+    def reload(self) -> None:
+        """After the torch networks were changed in place (a custom initialisation): copy them into the
+        compiled engine."""
+        if self.compiled is not None:
+            self.compiled.pull()
 
     def remember(self, obs: np.ndarray, act: np.ndarray, rew: float, next_obs: np.ndarray, done: bool) -> None:
         """One transition into the replay buffer; its observation into the normaliser's statistics."""
@@ -401,6 +417,11 @@ class TD3:
         return obs, act, rew, next_obs, done
 
     def act(self, obs: np.ndarray, explore: bool) -> np.ndarray:
+        if self.compiled is not None:
+            a = self.compiled.policy(obs[None])[0].astype(float)
+            if explore:
+                a = a + self.rng.normal(0.0, self.config.exploration_std, size=a.shape)
+            return np.clip(a, -self.bound, self.bound)
         with torch.no_grad():
             x = torch.as_tensor(obs, dtype=torch.float32)
             a = self.actor(x if self.normalizer is None else self.normalizer(x)).numpy()
@@ -408,10 +429,26 @@ class TD3:
             a = a + self.rng.normal(0.0, self.config.exploration_std, size=a.shape)
         return np.clip(a, -self.bound, self.bound)
 
+    def policy(self, obs: np.ndarray) -> np.ndarray:
+        """The current actor's deterministic actions for a batch of (unnormalised) observations."""
+        if self.compiled is not None:
+            if len(obs) <= 64:  # a few rows: the compiled forward; more: torch's matmuls are faster
+                return self.compiled.policy(obs)
+            self.compiled.push_actor()
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32)
+            return self.actor(x if self.normalizer is None else self.normalizer(x)).numpy()
+
     def update(self) -> dict[str, float]:
         """One TD3 train step with hand-written gradients (``_Backprop``): the same losses, targets and
         Adam steps as ``update_autograd``, without building a graph; equal to it up to float rounding
-        (tested)."""
+        (tested). With ``engine = "compiled"``, the same step by ``td3_kernels`` (also tested)."""
+        if self.compiled is not None:
+            if type(self.buffer) is ReplayBuffer:  # the kernel draws the minibatch itself
+                loss, q, actor_loss = self.compiled.train(1)
+            else:  # a buffer with its own sampling (HIRO's relabelling)
+                loss, q, actor_loss = self.compiled.train_batch(tuple(t.numpy() for t in self._sample()))
+            return {"critic_loss": loss, "q": q} | ({} if np.isnan(actor_loss) else {"actor_loss": actor_loss})
         cfg = self.config
         obs, act, rew, next_obs, done = self._sample()
         with torch.no_grad():
@@ -475,6 +512,8 @@ class TD3:
 
         The replay buffer is separate (``replay``): plain arrays, stored as npz.
         """
+        if self.compiled is not None:
+            self.compiled.push()
         return {
             "actor": self.actor.state_dict(), "critics": self.critics.state_dict(),
             "actor_target": self.actor_target.state_dict(), "critics_target": self.critics_target.state_dict(),
@@ -503,6 +542,7 @@ class TD3:
             torch.set_rng_state(state["torch_rng"])
         if replay is not None:
             self.buffer.load(replay)
+        self.reload()
 
 
 @dataclass

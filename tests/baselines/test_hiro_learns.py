@@ -3,6 +3,7 @@ evaluation) a few thousand steps bring the deterministic two-level policy clearl
 than the untrained one."""
 
 import numpy as np
+import pytest
 import torch
 
 from avi_orch.baselines.flat import flat_task
@@ -49,20 +50,20 @@ def final_distances(agent: Agent, starts: np.ndarray) -> np.ndarray:
     problem, c, d = agent.problem, agent.cfg.subgoal_every, len(agent.subgoal_bound)
     s = problem.sim_reset(starts, None)
     goal = np.zeros((len(s), d))
-    with torch.no_grad():
-        for t in range(problem.horizon + 1):
-            if t % c == 0:
-                seen = np.concatenate([s, np.broadcast_to(agent.task_goal, s.shape)], axis=1)
-                goal = agent.hi.actor(torch.as_tensor(seen, dtype=torch.float32)).numpy().astype(float)
-            a = agent.lo.actor(torch.as_tensor(low_input(s, goal, True), dtype=torch.float32)).numpy()
-            s2, _ = problem.sim_step(s, a.astype(float), reject_blocked=True)
-            goal, s = s[:, :d] + goal - s2[:, :d], s2
+    for t in range(problem.horizon + 1):
+        if t % c == 0:
+            seen = np.concatenate([s, np.broadcast_to(agent.task_goal, s.shape)], axis=1)
+            goal = agent.hi.policy(seen).astype(float)
+        a = agent.lo.policy(low_input(s, goal, True))
+        s2, _ = problem.sim_step(s, a.astype(float), reject_blocked=True)
+        goal, s = s[:, :d] + goal - s2[:, :d], s2
     return np.linalg.norm(s - agent.task_goal, axis=1)
 
 
-def test_hiro_gets_closer_to_the_goal_in_an_open_room():
+@pytest.mark.parametrize("engine", ["torch", "compiled"])
+def test_hiro_gets_closer_to_the_goal_in_an_open_room(engine: str) -> None:
     torch.set_num_threads(1)
-    task = flat_task(parse_task(OPEN_ROOM))
+    task = flat_task(parse_task(OPEN_ROOM + f'engine = "{engine}"\n'))
     problem = FAMILIES.get("rooms").problem(task.problem())
     agent = Agent(problem, task.learner, 0)
     rng = np.random.default_rng(0)

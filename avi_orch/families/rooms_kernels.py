@@ -130,12 +130,26 @@ def _rollout_kernel(sizes: tuple[int, ...]) -> Any:
                 k = 0
                 for layer in range(n_layers):
                     fan_in, fan_out = sizes[layer], sizes[layer + 1]
-                    for j in range(fan_out):
-                        h[j] = 0.0
-                    for i in range(fan_in):  # output j sums x[i] W[j, i] over i, in order
-                        xi = x[i]
-                        for j in range(fan_out):
-                            h[j] += xi * p[k + j * fan_in + i]
+                    # output j sums x[i] W[j, i] over i, in order (W's row j is contiguous), four outputs at a
+                    # time: four independent sums instead of one chain of dependent multiply-adds
+                    j = 0
+                    while j + 4 <= fan_out:
+                        r0 = k + j * fan_in
+                        r1, r2, r3 = r0 + fan_in, r0 + 2 * fan_in, r0 + 3 * fan_in
+                        a0 = a1 = a2 = a3 = 0.0
+                        for i in range(fan_in):
+                            xi = x[i]
+                            a0 += xi * p[r0 + i]
+                            a1 += xi * p[r1 + i]
+                            a2 += xi * p[r2 + i]
+                            a3 += xi * p[r3 + i]
+                        h[j], h[j + 1], h[j + 2], h[j + 3] = a0, a1, a2, a3
+                        j += 4
+                    for o in range(j, fan_out):
+                        acc, row = 0.0, k + o * fan_in
+                        for i in range(fan_in):
+                            acc += x[i] * p[row + i]
+                        h[o] = acc
                     k += fan_in * fan_out
                     if layer == n_layers - 1:
                         for j in range(fan_out):
@@ -243,12 +257,26 @@ def _product_kernel(sizes: tuple[int, ...], n_choices: int) -> Any:
                 k = q * net
                 for layer in range(n_layers):
                     fan_in, fan_out = sizes[layer], sizes[layer + 1]
-                    for j in range(fan_out):
-                        h[j] = 0.0
-                    for i in range(fan_in):
-                        xi = x[i]
-                        for j in range(fan_out):
-                            h[j] += xi * p[k + j * fan_in + i]
+                    # output j sums x[i] W[j, i] over i, in order (W's row j is contiguous), four outputs at a
+                    # time: four independent sums instead of one chain of dependent multiply-adds
+                    j = 0
+                    while j + 4 <= fan_out:
+                        r0 = k + j * fan_in
+                        r1, r2, r3 = r0 + fan_in, r0 + 2 * fan_in, r0 + 3 * fan_in
+                        a0 = a1 = a2 = a3 = 0.0
+                        for i in range(fan_in):
+                            xi = x[i]
+                            a0 += xi * p[r0 + i]
+                            a1 += xi * p[r1 + i]
+                            a2 += xi * p[r2 + i]
+                            a3 += xi * p[r3 + i]
+                        h[j], h[j + 1], h[j + 2], h[j + 3] = a0, a1, a2, a3
+                        j += 4
+                    for o in range(j, fan_out):
+                        acc, row = 0.0, k + o * fan_in
+                        for i in range(fan_in):
+                            acc += x[i] * p[row + i]
+                        h[o] = acc
                     k += fan_in * fan_out
                     if layer == n_layers - 1:
                         for j in range(fan_out):

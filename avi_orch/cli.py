@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import NoReturn
 
 import click
+import tomli_w
 
 from avi_orch.config import INT64_MAX, check_name, check_number
 from avi_orch.families import FAMILIES
@@ -39,7 +40,7 @@ from avi_orch.store.layout import MARKER, contents, unmake
 from avi_orch.store.objects import is_remote, local_path
 from avi_orch.store.payloads import payload_path
 from avi_orch.tables import TABLES, ResultStore, open_store, table
-from avi_orch.task import Task, TaskError, load_task, parse_task
+from avi_orch.task import Task, TaskError, apply_overrides, load_task, parse_task, task_from_dict
 
 
 def _remember_catalog(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
@@ -52,9 +53,16 @@ def store_option(f):
                      help="Local folder of the catalog of a store URL (default: one per URL under "
                           "~/.cache/avi-orch).")(f)
     # checked by the store: one line if it is a file, an unknown protocol or a backend not installed
-    return click.option("--store", "store_path", default="artifacts", show_default=True,
+    return click.option("--store", "store_path", default="artifacts", show_default=True, envvar="AVI_ORCH_STORE",
+                        show_envvar=True,
                         help="Artifact store: a folder (local or a shared mount) or a URL such as "
                              "s3://bucket/prefix (any installed fsspec backend).")(f)
+
+
+def set_option(f):
+    """``--set KEY=VALUE`` (repeatable): a task field overridden in the parsed document, not the file."""
+    return click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                        help="Override a task field, e.g. --set learner.iterations=100 (repeatable).")(f)
 
 
 def _catalog() -> str | None:
@@ -199,9 +207,13 @@ def _store(path: str, create: bool = False, readonly: bool = False) -> ResultSto
         _fail(f"--store {path}: {exc.strerror or exc}")
 
 
-def _task(task_file: str) -> Task:
+def _task(task_file: str, overrides: tuple[str, ...] = ()) -> Task:
+    """The task of TASK_FILE with its ``--set`` overrides applied, or one line and exit 2."""
     try:
-        return load_task(task_file)
+        task = load_task(task_file)
+        if overrides:
+            task = task_from_dict(apply_overrides(task.document, list(overrides)), f"{task_file} with --set")
+        return task
     except TaskError as exc:
         _fail(str(exc))
 
@@ -212,10 +224,12 @@ def _task(task_file: str) -> Task:
 @click.option("--name", help="Run name (default: the task's name). An existing run with this name resumes.")
 @click.option("--seed", type=int, help="Override the task's seed.")
 @click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
+@set_option
 @_execution_options
-def run(task_file: str, store_path: str, name: str | None, seed: int | None, force: bool, **execution: object) -> None:
+def run(task_file: str, store_path: str, name: str | None, seed: int | None, force: bool, overrides: tuple[str, ...],
+        **execution: object) -> None:
     """Run TASK_FILE with A-AVI (running it again resumes)."""
-    task = _task(task_file)
+    task = _task(task_file, overrides)
     _check_options(name, seed, execution)
     before = None if is_remote(store_path) else contents(local_path(store_path))
     fresh = not is_remote(store_path) and not (before or set()) - {MARKER}
@@ -260,11 +274,12 @@ def resume(run_name: str, store_path: str, **execution: object) -> None:
 @click.option("--algorithm", type=click.Choice(["r-avi", "a-avi"]), default="r-avi", show_default=True,
               help="r-avi: plan with bounds, no training; a-avi: fine-tune the options on the new task.")
 @click.option("--force", is_flag=True, help="Continue an existing run although its task file changed.")
+@set_option
 @_execution_options
 def plan(task_file: str, options_from: str, store_path: str, name: str | None, algorithm: str, force: bool,
-         **execution: object) -> None:
+         overrides: tuple[str, ...], **execution: object) -> None:
     """Re-plan TASK_FILE with the options learned by another run."""
-    task = _task(task_file)
+    task = _task(task_file, overrides)
     _check_options(name, None, execution)
     _execute(RunRequest(task, _store(store_path), name, force=force, options_from=options_from, **execution),
              algorithm=algorithm)
@@ -497,17 +512,28 @@ def runs(store_path: str) -> None:
 
 @main.command()
 @click.argument("task_file", type=click.Path(dir_okay=False))
-def check(task_file: str) -> None:
+@set_option
+@click.option("--resolved", is_flag=True, help="Print every resolved setting (defaults included) as TOML.")
+def check(task_file: str, overrides: tuple[str, ...], resolved: bool) -> None:
     """Validate TASK_FILE and print its regions and edges."""
-    try:
-        task = load_task(task_file)
-    except TaskError as exc:
-        _fail(str(exc))
+    task = _task(task_file, overrides)
+    if resolved:
+        click.echo(tomli_w.dumps(_toml_ready(task.resolved())), nl=False)
+        return
     names = task.regions.names
     click.echo(f"{task.name}: {len(names)} regions, {sum(map(len, task.edges))} options; "
                f"initial {names[task.initial]}, goal {names[task.goal]}")
     for q, out in enumerate(task.edges):
         click.echo(f"  {names[q]} -> {', '.join(names[t] for t in out) or '(sink)'}")
+
+
+def _toml_ready(value: object) -> object:
+    """``value`` with what TOML cannot hold made writable: None as the empty string, tuples as lists."""
+    if isinstance(value, dict):
+        return {str(k): _toml_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_toml_ready(v) for v in value]
+    return "" if value is None else value
 
 
 @main.command()

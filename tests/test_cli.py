@@ -42,3 +42,22 @@ def test_run_results_and_runs_commands(tmp_path):
     changed.write_text((JOBS / "four_rooms_tiny.toml").read_text().replace("episodes = 100", "episodes = 50"))
     refused = runner.invoke(main, ["run", str(changed), "--store", store])
     assert refused.exit_code == 2 and "different task" in refused.output
+
+
+def test_set_overrides_run_and_check_and_the_store_comes_from_the_environment(tmp_path, monkeypatch):
+    store = str(tmp_path / "s")
+    cmd = [sys.executable, "-m", "avi_orch.cli", "run", str(JOBS / "four_rooms_tiny.toml"), "--store", store,
+           "--workers", "1", "--set", "avi.rounds=1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "round  1/1" in out.stdout and "round  2/" not in out.stdout
+    monkeypatch.setenv("AVI_ORCH_STORE", store)  # no --store: the variable names it
+    res = CliRunner().invoke(main, ["results", "four-rooms-tiny", "--format", "csv"])
+    assert res.exit_code == 0 and len(res.output.strip().splitlines()) == 2  # the header and round 1
+    resolved = CliRunner().invoke(main, ["check", str(JOBS / "nine_rooms.toml"), "--set", "avi.rounds=7",
+                                         "--resolved"])
+    assert resolved.exit_code == 0
+    import tomllib
+    assert tomllib.loads(resolved.output)["avi"]["rounds"] == 7
+    bad = CliRunner().invoke(main, ["check", str(JOBS / "nine_rooms.toml"), "--set", "avi.rounds=-1"])
+    assert bad.exit_code == 2 and "avi.rounds: must be positive" in bad.output

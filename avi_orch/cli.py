@@ -21,7 +21,7 @@ import tomli_w
 from avi_orch.config import INT64_MAX, check_name, check_number
 from avi_orch.families import FAMILIES
 from avi_orch.progress import setup_logging
-from avi_orch.reports import bound_report, evaluation_summary, format_table
+from avi_orch.reports import TABLE_LIMIT, bound_report, evaluation_summary, format_table
 from avi_orch.runs import (
     RunError,
     RunFailed,
@@ -345,8 +345,10 @@ def _collect_garbage(store: ResultStore, yes: bool, replays: bool) -> None:
 @click.option("--task", "task_name", help="Only runs of this task.")
 @click.option("--iteration", type=int, help="Only this round.")
 @click.option("--format", "fmt", default="table", show_default=True, type=click.Choice(["table", "csv", "json"]))
+@click.option("--limit", type=click.IntRange(min=0), help=f"At most this many rows (0: all; default: {TABLE_LIMIT} "
+                                                          "in the table format, all in csv and json).")
 def results(run_name: str | None, store_path: str, table_name: str, task_name: str | None, iteration: int | None,
-            fmt: str) -> None:
+            fmt: str, limit: int | None) -> None:
     """Print a results table (of RUN_NAME, or of every run)."""
     try:
         store = open_store(store_path, catalog=_catalog(), readonly=True)
@@ -363,7 +365,7 @@ def results(run_name: str | None, store_path: str, table_name: str, task_name: s
             df = df[df[column] == iteration]
     except StoreError as exc:
         _fail(str(exc), _code(exc))
-    click.echo(format_table(df, fmt))
+    click.echo(format_table(df, fmt, limit))
 
 
 @main.command()

@@ -7,16 +7,33 @@ import pandas as pd
 EVAL_COLUMNS = ["run", "iteration", "samples", "success_rate", "discounted_return", "wall_seconds", "plan"]
 
 
-def format_table(df: pd.DataFrame, fmt: str = "table") -> str:
+TABLE_LIMIT = 200  # rows the terminal table shows unless --limit says otherwise
+EPOCH_COLUMNS = ("start", "end")  # the jobs table's times: seconds since the epoch in the store
+
+
+def format_table(df: pd.DataFrame, fmt: str = "table", limit: int | None = None) -> str:
+    """``df`` as csv, json or a terminal table. ``limit``: at most that many rows (0: all; the table
+    format's default is ``TABLE_LIMIT``, csv and json give every row unless told). The table format
+    shows epoch times as UTC dates; csv and json keep the stored numbers."""
+    if limit is None:
+        limit = TABLE_LIMIT if fmt == "table" else 0
+    rest = max(len(df) - limit, 0) if limit else 0
+    shown = df.head(limit) if rest else df
     if fmt == "csv":
-        return df.to_csv(index=False)
+        return shown.to_csv(index=False)
     if fmt == "json":
-        return df.to_json(orient="records", indent=1)
+        return shown.to_json(orient="records", indent=1)
     if df.empty:
         return "(no rows)"
-    with pd.option_context("display.max_rows", 500, "display.max_columns", 50, "display.width", 200,
-                           "display.max_colwidth", 120):
-        return df.to_string(index=False)
+    shown = shown.copy()
+    for col in EPOCH_COLUMNS:
+        if col in shown and pd.api.types.is_float_dtype(shown[col]):
+            shown[col] = pd.to_datetime(shown[col], unit="s", utc=True).dt.strftime("%Y-%m-%d %H:%M:%S")
+    with pd.option_context("display.max_columns", 50, "display.width", 200, "display.max_colwidth", 120):
+        text = shown.to_string(index=False)
+    if rest:
+        text += f"\n... {rest:,} more rows (--limit 0 shows all; --format csv writes them for pandas)"
+    return text
 
 
 def evaluation_summary(df: pd.DataFrame) -> pd.DataFrame:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import NoReturn
 
 import click
+import pandas as pd
 import tomli_w
 
 from avi_orch.config import INT64_MAX, check_name, check_number
@@ -497,8 +498,33 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
         executor.shutdown(wait=False, cancel_futures=True)
     for run_name, state in status.items():
         click.echo(f"{run_name}: {state}")
+    _sweep_summary(store_path, list(status))
     if any(state != "done" for state in status.values()):
         sys.exit(1)
+
+
+def _sweep_summary(store_path: str, runs_: list[str]) -> None:
+    """Per round, the mean ± std over the sweep's runs of success, return and samples (from the store's
+    evaluations table: ``avi-orch results --format csv`` gives the same rows)."""
+    try:
+        store = open_store(store_path, catalog=_catalog(), readonly=True)
+        try:
+            ev = store.table("evaluations")
+        finally:
+            store.close()
+    except StoreError:
+        return  # the runs' own lines above already said what happened
+    ev = ev[ev.run.isin(runs_)]
+    if ev.empty:
+        return
+
+    def spread(x: pd.Series) -> str:
+        return f"{x.mean():.3f} ± {x.std(ddof=0):.3f}"
+
+    rows = [{"round": int(r), "runs": len(g), "success": spread(g.success_rate), "return": spread(g.discounted_return),
+             "samples": f"{g.samples.mean():,.0f}"} for r, g in ev.groupby("iteration")]
+    click.echo(f"mean ± std over the {ev.run.nunique()} runs:")
+    click.echo(format_table(pd.DataFrame(rows)))
 
 
 @main.command()

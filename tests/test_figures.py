@@ -126,3 +126,9 @@ def test_sweep_interleaves_runs_on_one_pool(tmp_path):
     # interleaved: the second run's jobs started before the first run had finished
     assert second.start.min() < first.end.max(), jobs[["run", "kind", "start", "end"]].to_string()
     assert (s.table("evaluations").groupby("run").iteration.max() == 2).all()
+    # the closing summary: per round, the mean ± std over the runs, as the evaluations table gives it
+    ev = s.table("evaluations")
+    r2 = ev[ev.iteration == 2]
+    assert "mean ± std over the 2 runs:" in res.output
+    expected = f"{r2.success_rate.mean():.3f} ± {r2.success_rate.std(ddof=0):.3f}"
+    assert any(line.split()[:2] == ["2", "2"] and expected in line for line in res.output.splitlines())

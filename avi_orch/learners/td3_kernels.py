@@ -1,24 +1,24 @@
-"""TD3's train step compiled (numba): the small networks of the rooms (30-30) at tens of thousands of
-updates a second on one core.
+"""TD3's train step compiled (numba), for the small networks of the rooms (30-30, batch 100).
 
-At these sizes (batch 100, widths 30) a torch update is about fifty small ops, each costing more in
-dispatch than in arithmetic, and the env step around it is a dozen numpy calls on one row. Here the
-whole step is one compiled function over plain float32 arrays: the same losses, targets, gradients
-and Adam arithmetic as ``td3.TD3.update`` (tested against it to float rounding), with every
-activation in a buffer allocated once. The training loops that call it (``CompiledTD3``'s callers:
-the rooms' option and HIRO loops) run their episodes in compiled code too, so no Python runs per step.
+At these sizes a torch update is about fifty small ops, each costing more in dispatch than in
+arithmetic. Here the whole step is one compiled call over plain float32 arrays: the same losses,
+targets, gradients and Adam arithmetic as ``td3.TD3.update`` (tested against it to float rounding),
+every activation in a buffer allocated once. It takes about 190 µs (some 5,000 updates a second on
+one core, about 13 GFLOP/s); the episode loops that call it once per env step stay in Python
+(docs/FIDELITY.md A13).
 
-Layout. Weights are stored (fan_in, fan_out) so that every layer is a loop over the batch, then over
-the inputs, with the outputs innermost and contiguous (vectorised). Both critics are stacked on a
-leading axis of 2, as ``td3.TwinCritic``. Each network's parameters live in one flat array (``*_flat``)
-that the layer arrays are views of, so Adam and the target update are single loops over it; its
-gradient, target copy and Adam moments have the same layout. ``CompiledTD3.pull``/``push`` copy a
-``td3.TD3``'s torch state in and out (once per job, round or checkpoint), so checkpoints, option
-artifacts and ``TD3.state()`` keep the torch format.
+Layout. Weights are stored (fan_in, fan_out), so every layer loops over blocks of four batch rows,
+then over the inputs, with the outputs innermost and contiguous (vectorised); hidden widths are
+padded to multiples of 8. Both critics are stacked on a leading axis of 2, as ``td3.TwinCritic``. A
+learner's parameters, targets, gradients and Adam moments live in one float32 arena; ``level`` makes
+the layer views of it inside the compiled code, so a call passes a few arrays (numba checks every
+argument's type on every call). ``CompiledTD3.pull``/``push`` copy a ``td3.TD3``'s torch state in and
+out (once per job, round or checkpoint), so checkpoints, option artifacts and ``TD3.state()`` keep
+the torch format.
 
 RNG. Minibatch indices and the target smoothing noise come from the learner's numpy Generator
 (numba draws from the same bit generator), not from torch's global RNG: the compiled engine is
-deterministic and resumable on its own, but does not reproduce the torch engine's random stream.
+deterministic and resumes exactly, but does not reproduce the torch engine's random stream.
 """
 
 from __future__ import annotations
@@ -58,9 +58,9 @@ class Twin(NamedTuple):
 
 
 class Level(NamedTuple):
-    """One TD3 learner's arrays: networks, targets, gradients (views of the ``*_flat`` arrays), Adam
-    moments, the action bound, counters ``[train_steps, actor Adam steps, critic Adam steps]`` and the
-    hyper-parameters ``HP``."""
+    """One TD3 learner's arrays, all views of its arena: networks, targets, gradients, their flat
+    spans (``*_flat``: Adam and the target update are single loops over them), Adam moments, the
+    action bound, counters ``[train_steps, actor Adam steps, critic Adam steps]`` and ``HP``."""
 
     actor: MLP
     actor_target: MLP

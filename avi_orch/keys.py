@@ -10,7 +10,7 @@ A job has two hashes:
   Dagster memoizes on a ``code_version``). Changing code the job does not use (the CLI, figures,
   docs) leaves the key alone.
 
-The fingerprint of a set of modules hashes the tokens (comments and blank lines dropped) of every
+The fingerprint of a set of modules hashes the tokens (comments, docstrings and blank lines dropped) of every
 module of ``avi_orch`` (and of a plug-in's own package) that they import, transitively, found by
 reading their ``import`` statements (``if TYPE_CHECKING:`` imports do not run, so they do not count).
 Third-party libraries (numpy, torch, MuJoCo) are not part of it.
@@ -97,12 +97,28 @@ def _imports(tree: ast.AST, roots: set[str]) -> set[str]:
     return {m for m in found if m.split(".")[0] in roots and m != "avi_orch"}
 
 
+def _docstrings(tree: ast.AST) -> set[tuple[int, int]]:
+    """Where the module's, classes' and functions' docstrings start (line, column)."""
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) \
+                    and isinstance(first.value.value, str):
+                out.add((first.value.lineno, first.value.col_offset))
+    return out
+
+
 @cache
 def _tokens(path: Path) -> str:
-    """The module's source as tokens: comments and layout do not count, code and docstrings do."""
+    """The module's source as tokens: comments, docstrings and layout do not count, code does (a
+    docstring is never run; other strings are values)."""
     skip = {tokenize.COMMENT, tokenize.NL, tokenize.INDENT, tokenize.DEDENT, tokenize.ENCODING}
-    toks = tokenize.tokenize(io.BytesIO(path.read_bytes()).readline)
-    return " ".join(t.string if t.type != tokenize.NEWLINE else "\n" for t in toks if t.type not in skip)
+    source = path.read_bytes()
+    docs = _docstrings(ast.parse(source))
+    toks = tokenize.tokenize(io.BytesIO(source).readline)
+    return " ".join(t.string if t.type != tokenize.NEWLINE else "\n" for t in toks
+                    if t.type not in skip and not (t.type == tokenize.STRING and t.start in docs))
 
 
 @cache

@@ -82,6 +82,24 @@ def test_keys_ignore_comments_and_code_the_jobs_do_not_use(package_copy):
     assert fingerprints() == base
 
 
+def test_keys_ignore_docstrings_but_not_strings(package_copy):
+    root, _, fingerprints, edit = package_copy
+    base = fingerprints()
+    path = root / "avi_orch" / "learners" / "ars.py"
+    text = path.read_text()
+    first = text.index('"""', text.index('"""') + 3) + 3  # the module docstring's end
+    path.write_text(text[:first - 3] + " Reworded for the reader." + text[first - 3:])
+    assert fingerprints() == base  # the module's docstring is not code
+    edit("learners/ars.py", '\n\ndef _helper() -> None:\n    """A docstring of a new function."""\n')
+    with_function = fingerprints()
+    assert changed(base, with_function)  # a new function is code
+    text = path.read_text()
+    path.write_text(text.replace('"""A docstring of a new function."""', '"""Said differently."""'))
+    assert fingerprints() == with_function  # only its docstring changed
+    edit("learners/ars.py", '\n_LABEL = "a string value"\n')
+    assert changed(with_function, fingerprints())  # a string that is a value counts
+
+
 def test_a_finished_run_reruns_only_the_stage_whose_code_changed_with_the_same_numbers(package_copy):
     root, python, _, edit = package_copy
     task = root / "tiny.toml"

@@ -42,7 +42,8 @@ def describe(record: dict[str, Any]) -> str:
 def progress_printer(echo: Echo, tty: bool, per_round: int | None = None) -> Callable[[str, Any, int, int], None]:
     """Live job progress of the training batches: a bar on a terminal, a line per finished job (and
     per tenth of a long job) otherwise. ``per_round``: count each round's train jobs against this
-    many, not against the batch's (a pipelined run is one batch of all rounds)."""
+    many, not against the batch's jobs (a batch also holds the round's evaluation; a pipelined run is
+    one batch of all rounds)."""
     bars: dict[int, tqdm] = {}  # round -> its training bar
     shown: dict[str, int] = {}  # job key -> tenths of its progress already printed (non-terminal output)
     running: dict[str, str] = {}  # job key -> its latest progress, for the bar's postfix

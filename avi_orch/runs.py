@@ -164,7 +164,9 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
              f"workers, store {store.location}" + (" (resuming)" if offset else ""))
         if req.dask and (link := getattr(factory(), "dashboard", "")):
             echo(f"Dask dashboard: {link}")
-        per_round = sum(map(len, task.edges)) * task.avi.train_chunks if task.avi.pipelined else None
+        # the counter runs over a round's train jobs only (a batch also holds the evaluation, and a
+        # pipelined batch all rounds)
+        per_round = n_options * task.avi.train_chunks
         scheduler = Scheduler(store, run, factory, clock_offset=offset,
                               on_event=progress_printer(echo, req.tty, per_round),
                               job_timeout=req.job_timeout, checkpoint_every=req.checkpoint_every,

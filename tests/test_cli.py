@@ -65,13 +65,15 @@ def test_set_overrides_run_and_check_and_the_store_comes_from_the_environment(tm
 
 def test_results_shows_dates_and_stops_at_a_limit(tmp_path):
     store = str(tmp_path / "s")
-    out = subprocess.run([sys.executable, "-m", "avi_orch.cli", "run", str(JOBS / "four_rooms_tiny.toml"), "--store",
-                          store, "--workers", "1", "--set", "avi.rounds=1"], capture_output=True, text=True, timeout=300)
+    cmd = [sys.executable, "-m", "avi_orch.cli", "run", str(JOBS / "four_rooms_tiny.toml"), "--store", store,
+           "--workers", "1", "--set", "avi.rounds=1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     jobs = CliRunner().invoke(main, ["results", "four-rooms-tiny", "--store", store, "--table", "jobs", "--limit", "2"])
     lines = jobs.output.strip().splitlines()
     assert jobs.exit_code == 0 and len(lines) == 4 and re.match(r"\.\.\. \d+ more rows", lines[-1])
     assert re.search(r"20\d\d-\d\d-\d\d \d\d:\d\d:\d\d", lines[1]) and "e+09" not in jobs.output
-    raw = CliRunner().invoke(main, ["results", "four-rooms-tiny", "--store", store, "--table", "jobs", "--format", "csv"])
+    raw = CliRunner().invoke(main, ["results", "four-rooms-tiny", "--store", store, "--table", "jobs",
+                                    "--format", "csv"])
     assert raw.exit_code == 0 and "more rows" not in raw.output  # csv: every row, the stored numbers
     assert len(raw.output.strip().splitlines()) > 4

@@ -12,6 +12,7 @@ import logging
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 from typing import NoReturn
 
@@ -289,12 +290,30 @@ def plan(task_file: str, options_from: str, store_path: str, name: str | None, a
 @main.command()
 @click.argument("run_name")
 @store_option
-def status(run_name: str, store_path: str) -> None:
+@click.option("--watch", is_flag=True, help="Show the status again every --every seconds until the run stops.")
+@click.option("--every", type=click.FloatRange(min=0.5, max=3600), default=5.0, show_default=True,
+              help="Seconds between two looks with --watch.")
+def status(run_name: str, store_path: str, watch: bool, every: float) -> None:
     """Rounds done and jobs done, running, failed and pending for RUN_NAME."""
-    try:
-        click.echo(run_status(_store(store_path, readonly=True), run_name))
-    except (StoreError, RunError) as exc:
-        _fail(str(exc), _code(exc))
+    while True:
+        try:
+            store = _store(store_path, readonly=True)
+            try:
+                report, running = run_status(store, run_name), store.run_info(run_name)["status"] == "running"
+            finally:
+                store.close()
+        except (StoreError, RunError) as exc:
+            _fail(str(exc), _code(exc))
+        if watch and sys.stdout.isatty():
+            click.clear()
+        click.echo(report)
+        if not (watch and running):
+            return
+        click.echo(f"(watching: again in {every:g} s; Ctrl-C stops)\n")
+        try:
+            time.sleep(every)
+        except KeyboardInterrupt:
+            sys.exit(130)
 
 
 @main.command()

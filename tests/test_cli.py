@@ -77,3 +77,8 @@ def test_results_shows_dates_and_stops_at_a_limit(tmp_path):
                                     "--format", "csv"])
     assert raw.exit_code == 0 and "more rows" not in raw.output  # csv: every row, the stored numbers
     assert len(raw.output.strip().splitlines()) > 4
+    watched = CliRunner().invoke(main, ["status", "four-rooms-tiny", "--store", store, "--watch", "--every", "0.5"])
+    assert watched.exit_code == 0 and watched.output.count("rounds done: 1/1") == 1  # a finished run: one look
+    assert "watching" not in watched.output
+    bad = CliRunner().invoke(main, ["status", "four-rooms-tiny", "--store", store, "--watch", "--every", "0"])
+    assert bad.exit_code == 2 and "--every" in bad.output

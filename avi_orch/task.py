@@ -204,9 +204,12 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
         raise TaskError(f"learner.kind: unknown learner {learner_kind!r}; choose one of "
                         + ", ".join(f'"{k}"' for k in LEARNERS.available()))
     for own in OWN_LEARNER.values():  # SpectRL and HIRO learn the whole task, not options
-        if (OWN_LEARNER.get(algorithm) == own) != (learner_kind == own):
-            raise TaskError(f"learner.kind: \"{own}\" goes with algorithm = \"{own}\" and only with it; "
-                            + ("remove learner.kind" if algorithm == own else f"choose {family.default_learner!r}"))
+        if algorithm == own and learner_kind != own:
+            raise TaskError(f"learner.kind: algorithm = \"{own}\" trains with its own learner, not "
+                            f"{learner_kind!r}; remove learner.kind (or write kind = \"{own}\")")
+        if learner_kind == own and algorithm != own:
+            raise TaskError(f"learner.kind: \"{own}\" goes with algorithm = \"{own}\" only (this task's is "
+                            f"{algorithm!r}); choose {family.default_learner!r}")
     learner = build(LEARNERS.get(learner_kind).config, learner_raw, "learner.")
     if learner_kind == "hiro" and not family.blocked_moves and learner.env_variant != "avi":
         raise TaskError(f"learner.env_variant: {kind} tasks have no blocked moves; \"hiro\" is HIRO's rooms, "

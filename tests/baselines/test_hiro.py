@@ -79,7 +79,7 @@ def test_hiro_variant_rejects_a_blocked_move_and_goes_on():
 def test_task_checks_for_hiro():
     text = TINY.read_text()
     assert load_task(TINY).learner_kind == "hiro"
-    pairing = re.escape('learner.kind: "hiro" goes with algorithm = "hiro" and only with it')
+    pairing = re.escape('learner.kind: "hiro" goes with algorithm = "hiro" only (this task\'s is \'flat\')')
     with pytest.raises(ValueError, match=pairing):
         parse_task(text.replace('algorithm = "hiro"', 'algorithm = "flat"').replace("[learner]",
                                                                                    '[learner]\nkind = "hiro"'))

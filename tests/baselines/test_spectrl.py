@@ -75,10 +75,13 @@ def test_task_checks_for_spectrl():
     no_spec = re.escape("learner.spec: no reference spec for 'four-rooms'; give the routes")
     with pytest.raises(ValueError, match=no_spec):
         parse_task(text.replace('spec = "9,4 14,9 | 9,14 14,9"', ""))
-    pairing = re.escape('learner.kind: "spectrl" goes with algorithm = "spectrl" and only with it')
+    pairing = re.escape('learner.kind: "spectrl" goes with algorithm = "spectrl" only (this task\'s is \'a-avi\')')
     with pytest.raises(ValueError, match=pairing):
         parse_task(text.replace('algorithm = "spectrl"', 'algorithm = "a-avi"').replace("[learner]",
                                                                                        '[learner]\nkind = "spectrl"'))
+    own = re.escape('learner.kind: algorithm = "spectrl" trains with its own learner, not \'ars\'; remove learner.kind')
+    with pytest.raises(ValueError, match=own):  # the message names the value the file holds
+        parse_task(text.replace("[learner]", '[learner]\nkind = "ars"'))
     with pytest.raises(ValueError, match=r"learner.spec: route 1: '9,x' is not a point"):
         parse_task(text.replace('spec = "9,4 14,9 | 9,14 14,9"', 'spec = "9,x"'))
     ant = parse_task((JOBS / "ant_maze_spectrl.toml").read_text().replace('spec = "14,2 14,14 0,16"', 'spec = ""')

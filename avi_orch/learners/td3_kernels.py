@@ -456,7 +456,7 @@ def _scratch(a: np.ndarray, idx: np.ndarray, dims: np.ndarray) -> Scratch:
 
 def scratch_size(dims: np.ndarray, batch: int) -> int:
     din, act, h0, h1 = (int(d) for d in dims)
-    return batch * (2 * din + 5 * act + 3 + 2 * h0 + 2 * h1 + 4 * (h0 + h1)) + 2 * batch
+    return batch * (2 * din + 4 * act + 3 + 6 * h0 + 6 * h1) + 2 * batch  # the views of _scratch, in its order
 
 
 @njit(cache=True, nogil=True)

@@ -14,7 +14,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import click
 import pandas as pd
@@ -209,6 +209,17 @@ def _store(path: str, create: bool = False, readonly: bool = False) -> ResultSto
         _fail(f"--store {path}: {exc.strerror or exc}")
 
 
+def _flat(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested settings dict as ``section.key`` -> value."""
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
 def _task(task_file: str, overrides: tuple[str, ...] = ()) -> Task:
     """The task of TASK_FILE with its ``--set`` overrides applied, or one line and exit 2."""
     try:
@@ -243,11 +254,18 @@ def run(task_file: str, store_path: str, name: str | None, seed: int | None, for
         raise
 
 
+# what ``resume --set`` may change: fields no finished job's identity depends on
+RESUMABLE_SETTINGS = ("avi.rounds",)
+
+
 @main.command()
 @click.argument("run_name")
 @store_option
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help=f"Change the stored task where no finished job depends on it: {', '.join(RESUMABLE_SETTINGS)} "
+                   "(e.g. --set avi.rounds=40 to go on for more rounds).")
 @_execution_options
-def resume(run_name: str, store_path: str, **execution: object) -> None:
+def resume(run_name: str, store_path: str, overrides: tuple[str, ...], **execution: object) -> None:
     """Resume RUN_NAME from the task stored with it."""
     _check_options(None, None, execution)
     store = _store(store_path)
@@ -258,6 +276,20 @@ def resume(run_name: str, store_path: str, **execution: object) -> None:
         task = parse_task(info["task"], f"{run_name}/task.toml")
     except TaskError as exc:
         _fail(f"run {run_name!r}: its stored task no longer parses ({exc})")
+    if overrides:
+        try:
+            changed = task_from_dict(apply_overrides(task.document, list(overrides)), f"{run_name} with --set")
+        except TaskError as exc:
+            _fail(str(exc))
+        before, after = _flat(task.resolved()), _flat(changed.resolved())
+        identity = sorted(k for k in before.keys() | after.keys()
+                          if before.get(k) != after.get(k) and k not in RESUMABLE_SETTINGS)
+        if identity:
+            _fail(f"--set {identity[0]}: it would change what run {run_name!r}'s finished jobs computed; resume "
+                  f"changes only {', '.join(RESUMABLE_SETTINGS)} (start a new run with 'avi-orch run TASK --set "
+                  f"{identity[0]}=... --name NEW')")
+        task = changed
+        store.update_run_task(run_name, task.content_hash(), task.seed, task.source_text)
     try:
         origin = catalog_json(info["options_from"], f"run {run_name}'s options_from", store.location) \
             if info["options_from"] else {}
@@ -456,6 +488,39 @@ def show(run_name: str, store_path: str, iteration: int | None, trajectories: in
     click.echo(f"wrote {output}: round {drawn['iteration']}, plan "
                + " -> ".join([e[0] for e in drawn["plan_edges"]] + [drawn["plan_edges"][-1][1]]
                              if drawn["plan_edges"] else ["(none)"]))
+
+
+@main.command()
+@click.argument("run_name")
+@store_option
+@click.option("--round", "round_", type=int, help="Round whose policy to film (default: the last).")
+@click.option("--episodes", type=int, default=1, show_default=True, help="Episodes, one after the other.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the first episode's start state.")
+@click.option("--fps", type=float, default=10.0, show_default=True, help="Frames (env steps) per second.")
+@click.option("-o", "--output", required=True, type=click.Path(), help="A .gif (or .mp4, with ffmpeg) to write.")
+def video(run_name: str, store_path: str, round_: int | None, episodes: int, seed: int, fps: float,
+          output: str) -> None:
+    """A video of RUN_NAME's hierarchical policy in its env (the rooms with the plan drawn; the ant needs OpenGL)."""
+    from avi_orch.api import Run
+    from avi_orch.video import VideoError, check_output, episode_frames, write_video
+
+    try:
+        check_number(episodes, "--episodes", {"ge": 1, "le": 100}, whole=True)
+        check_number(seed, "--seed", {"ge": 0}, whole=True)
+        check_number(fps, "--fps", {"gt": 0, "le": 240}, whole=False)
+        check_output(output)
+        store = _store(store_path)
+        if store.run_info(run_name) is None:
+            _fail(f"no run named {run_name!r} in {store_path}; see 'avi-orch runs'")
+        policy = Run(store, run_name).policy(round_)
+        frames, reached = episode_frames(policy, episodes, seed)
+        write_video(frames, output, fps)
+    except (TaskError, RunError, VideoError, StoreError, NotImplementedError) as exc:
+        _fail(str(exc), _code(exc))
+    except OSError as exc:
+        _fail(f"-o {output}: cannot write the video ({exc.strerror})")
+    click.echo(f"wrote {output}: round {policy.round}, {episodes} episode{'s' * (episodes != 1)}, "
+               f"{len(frames)} frames, goal reached in {reached}; plan {' -> '.join(policy.path)}")
 
 
 MAX_SEEDS = 10_000  # a sweep's runs each get a thread, a lock and a catalog connection

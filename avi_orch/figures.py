@@ -162,18 +162,12 @@ def _save(fig: Any, ax: Any, out: str | Path) -> None:
     plt.close(fig)
 
 
-def _short(name: str) -> str:
-    return name.replace("door", "d").replace("centre", "c").replace("random", "r")
-
-
 def show_map(store: Store, run: str, out: str | Path, iteration: int | None = None, trajectories: int = 5,
              seed: int = 0) -> dict[str, Any]:
     """The environment (drawn by its family) with regions, edges, the plan (with P̂), sampled
     trajectories of the hierarchical policy and the start states D, for one round of a run."""
+    from avi_orch.api import Run, RunError
     from avi_orch.families import FAMILIES
-    from avi_orch.graph import option_name
-    from avi_orch.learners import LEARNERS
-    from avi_orch.stages.common import option_choice
     from avi_orch.task import parse_task
 
     info = store.run_info(run)
@@ -202,7 +196,7 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
         ax.add_patch(Rectangle((reg.low[0], reg.low[1]), reg.high[0] - reg.low[0], reg.high[1] - reg.low[1],
                                fill=True, alpha=0.35, color=colour, lw=1.5))
         c = reg.centre
-        ax.text(c[0], c[1] + 1.3, _short(reg.name), ha="center", fontsize=6.5, color=colour,
+        ax.text(c[0], c[1] + 1.3, reg.name, ha="center", fontsize=6.5, color=colour,
                 bbox={"facecolor": "white", "alpha": 0.7, "pad": 0.5, "lw": 0})
     dist = refs[(refs.stage == "collect") & (refs["round"] == iteration)]
     if dist.empty:  # a transfer run draws its start states from the distribution it reused
@@ -234,15 +228,15 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
             ax.text(mid[0], mid[1], label, fontsize=7, color="tab:orange", ha="center",
                     bbox={"facecolor": "white", "alpha": 0.8, "pad": 0.5, "lw": 0})
             plan_edges.append((names[q], chosen, label))
-    # the options the run used in that round (a transfer run reuses round-0 "option" refs)
-    opts = refs[refs.stage.isin(["train", "option"]) & refs["round"].isin([iteration, 0])].set_index("edge")["key"]
     drawn = 0
-    if trajectories and all(option_name(names, q, t) in opts.index for q, _, t in problem.options):
-        learner = LEARNERS.get(task.learner_kind)
-        actors = [learner.actor(store.read(opts[option_name(names, q, t)]), problem) for q, _, t in problem.options]
+    try:
+        policy = Run(store, run).policy(iteration) if trajectories else None
+    except RunError:  # a round whose options are not all trained yet: the map without trajectories
+        policy = None
+    if policy is not None:
         rng = np.random.default_rng(seed)
         starts = problem.initial_starts(problem.regions.initial, trajectories, rng)
-        ro = problem.task_rollouts(actors, option_choice(problem, plan), starts, rng, record=True)
+        ro = problem.task_rollouts(policy.actors, policy.choice, starts, rng, record=True)
         for k in range(trajectories):
             path = ro.trajectories[: ro.steps[k] + 1, k]
             ax.plot(path[:, 0], path[:, 1], lw=0.9, color="tab:cyan", alpha=0.9,

@@ -24,11 +24,12 @@ import os
 import re
 import shutil
 import signal
+import sys
 import tempfile
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -98,9 +99,30 @@ class _WorkerProcess(mp.context.SpawnProcess):
     def start(self) -> None:
         previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
-            super().start()
+            with _main_hidden():
+                super().start()
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+@contextlib.contextmanager
+def _main_hidden() -> Iterator[None]:
+    """Hide the coordinator's ``__main__`` while a worker is spawned. Spawn would import it again in
+    the worker (as ``__mp_main__``), which runs a script's top level again, and a script that calls
+    ``avi_orch.run`` without an ``if __name__ == "__main__"`` guard would start a pool in every worker.
+    Workers run avi_orch's jobs, whose functions and plug-ins they import by module name."""
+    main = sys.modules.get("__main__")
+    if main is None:
+        yield
+        return
+    saved = {name: main.__dict__[name] for name in ("__file__", "__spec__") if name in main.__dict__}
+    main.__dict__.pop("__file__", None)
+    main.__spec__ = None
+    try:
+        yield
+    finally:
+        main.__dict__.pop("__spec__", None)
+        main.__dict__.update(saved)
 
 
 class _SpawnContext(mp.context.SpawnContext):

@@ -161,6 +161,23 @@ class Task:
         """Hash of the resolved task (not the file's text): comments and layout of the file do not count."""
         return hashlib.sha256(json.dumps(self.resolved(), sort_keys=True).encode()).hexdigest()[:16]
 
+    @classmethod
+    def from_toml(cls, path: str | Path) -> Task:
+        """The task of a TOML task file (as ``avi-orch run`` reads it)."""
+        return load_task(path)
+
+    @classmethod
+    def from_dict(cls, document: dict[str, Any]) -> Task:
+        """The task of a document laid out as a task file, e.g. ``{"name": ..., "env": {...}, ...}``."""
+        if not isinstance(document, dict):
+            raise TaskError(f"Task.from_dict: give a dict laid out as a task file, not {type(document).__name__}")
+        return task_from_dict(document, "Task.from_dict")
+
+    def replace(self, **settings: Any) -> Task:
+        """This task with fields set by the CLI's dotted names: ``task.replace(seed=3)``,
+        ``task.replace(**{"avi.rounds": 5, "learner.iterations": 100})`` (as ``--set avi.rounds=5``)."""
+        return task_from_dict(set_fields(self.document, settings), f"{self.name} with replace()")
+
 
 def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None = None) -> Task:
     """A validated task from a parsed TOML document (``text``: its source, else the document dumped)."""
@@ -227,7 +244,10 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
         raise TaskError(f"avi.train_chunks: must be <= {most} (got {avi.train_chunks}); each chunk trains a share "
                         f"of the round's {budget}")
     if text is None:  # a document built from data (sweeps, --set) is stored as this text and parsed again on resume
-        text = tomli_w.dumps(raw)
+        try:
+            text = tomli_w.dumps(raw)
+        except TypeError as exc:  # a value TOML has no type for (a numpy number, a Path, None)
+            raise TaskError(f"{origin}: {exc}; give plain str, int, float, bool, list and dict values") from None
         check_task_size(len(text.encode("utf-8", "surrogatepass")), origin)
     task = Task(name=name, seed=seed, algorithm=algorithm, family=kind, env=section.env, regions=regions,
                 edges=edges, horizon=section.horizon, option_horizon=section.option_horizon, gamma=section.gamma,
@@ -318,7 +338,7 @@ def load_task(path: str | Path) -> Task:
 
 def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
     """A copy of the document ``raw`` with ``key.path=value`` overrides (value parsed as TOML, else a string)."""
-    out = copy.deepcopy(raw)
+    settings: dict[str, Any] = {}
     for item in overrides:
         if "=" not in item:
             raise TaskError(f"--set {item!r}: write it as section.key=value, e.g. learner.iterations=100")
@@ -328,15 +348,25 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
             value = tomllib.loads(f"v = {value_text}")["v"]
         except tomllib.TOMLDecodeError:
             value = value_text
-        *parents, leaf = path.strip().split(".")
+        settings[path.strip()] = value
+    return set_fields(raw, settings, "--set")
+
+
+def set_fields(raw: dict[str, Any], settings: dict[str, Any], what: str = "replace") -> dict[str, Any]:
+    """A copy of the document ``raw`` with each dotted ``section.key`` of ``settings`` set to its value."""
+    out = copy.deepcopy(raw)
+    for path, value in settings.items():
+        if not isinstance(path, str) or not path or any(not part for part in path.split(".")):
+            raise TaskError(f"{what} {path!r}: name a field as section.key, e.g. avi.rounds")
+        *parents, leaf = path.split(".")
         table = out
         for key in parents:
             table = table.setdefault(key, {})
             if not isinstance(table, dict):
-                raise TaskError(f"--set {item!r}: {key} is not a table")
-        table[leaf] = value
+                raise TaskError(f"{what} {path}={value!r}: {key} is not a table")
+        table[leaf] = copy.deepcopy(value)
     return out
 
 
 __all__ = ["WHOLE_TASK", "AVIConfig", "EvalConfig", "RAVIConfig", "Task", "TaskError", "apply_overrides", "job_memory",
-           "load_task", "memory_limit", "parse_task", "task_from_dict"]
+           "load_task", "memory_limit", "parse_task", "set_fields", "task_from_dict"]

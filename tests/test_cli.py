@@ -61,6 +61,18 @@ def test_set_overrides_run_and_check_and_the_store_comes_from_the_environment(tm
     assert tomllib.loads(resolved.output)["avi"]["rounds"] == 7
     bad = CliRunner().invoke(main, ["check", str(JOBS / "nine_rooms.toml"), "--set", "avi.rounds=-1"])
     assert bad.exit_code == 2 and "avi.rounds: must be positive" in bad.output
+    # resume --set goes on for more rounds; the finished round is not recomputed
+    refused = CliRunner().invoke(main, ["resume", "four-rooms-tiny", "--set", "learner.iterations=5"])
+    assert refused.exit_code == 2 and "--set learner.iterations: it would change what run" in refused.output
+    more = CliRunner().invoke(main, ["resume", "four-rooms-tiny", "--set", "avi.rounds=2", "--workers", "0"])
+    assert more.exit_code == 0, more.output
+    assert "round  2/2" in more.output and "round 1 train 3/3 cached" in more.output
+    assert not re.search(r"round 1 train \d/3 done", more.output)
+    from avi_orch import load_run
+    run = load_run(store, "four-rooms-tiny")
+    assert list(run.evaluations.iteration) == [1, 2] and run.task.avi.rounds == 2
+    jobs = run.table("jobs")
+    assert (jobs[jobs["round"] == 1].kind == "train").sum() == 3  # round 1's options trained once
 
 
 def test_results_shows_dates_and_stops_at_a_limit(tmp_path):

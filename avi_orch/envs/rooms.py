@@ -133,15 +133,17 @@ class RoomsEnv(gym.Env):
     """The final-task rooms environment (facts §1.8, first row), one episode at a time.
 
     Start states are uniform in the 1×1 square at the centre of the initial
-    region; the episode terminates on entering the goal region (reward 1) or on
-    a collision (reward 0, a failure), and is truncated after ``horizon + 1``
+    region (``reset(options={"start": s})`` starts at ``s``); the episode
+    terminates on entering the goal region (reward 1) or on a collision
+    (reward 0, a failure), and is truncated after ``horizon + 1``
     steps (the reference's counter rule, Q6). ``avi_orch/Rooms-v0`` registers
     ``max_episode_steps = DEFAULT_HORIZON + 1``, the same step; pass
     ``max_episode_steps=horizon + 1`` to ``gym.make`` with a longer horizon.
 
-    ``render_mode="rgb_array"`` draws a top-down map in numpy: image row ↔ state
-    axis 0, column ↔ axis 1 (room (a, b) sits at row a, column b), ``RENDER_SCALE``
-    pixels per unit.
+    ``render_mode="rgb_array"`` draws a top-down map in numpy, oriented as
+    ``avi-orch show`` draws it: image column ↔ state axis 0 (left to right), row ↔
+    axis 1 (bottom to top), ``RENDER_SCALE`` pixels per unit (``to_pixels`` maps
+    states to pixels).
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}  # one move a frame
@@ -191,7 +193,13 @@ class RoomsEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self._state = self.regions.sample_centre(self.initial, 1, self.np_random)[0]
+        if options and "start" in options:  # a given start state, e.g. one of the evaluation stage's
+            start = np.asarray(options["start"], dtype=np.float64)
+            if start.shape != (2,) or not np.isfinite(start).all():
+                raise ValueError(f"options['start']: give a finite state of shape (2,), got {options['start']!r}")
+            self._state = start.copy()
+        else:
+            self._state = self.regions.sample_centre(self.initial, 1, self.np_random)[0]
         self._moves = 0
         return self._state.copy(), {"region": int(self.regions.locate(self._state[None])[0])}
 
@@ -219,7 +227,19 @@ class RoomsEnv(gym.Env):
         u, v = self._pixel_centres()
         disc = (u[:, None] - self._state[0]) ** 2 + (v[None, :] - self._state[1]) ** 2 <= 0.25
         frame[disc] = self.AGENT
-        return frame
+        return self._oriented(frame)
+
+    def to_pixels(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows and columns of ``render()``'s frame at states (n, 2), unclipped."""
+        k = self.RENDER_SCALE
+        states = np.asarray(states, dtype=np.float64).reshape(-1, 2)
+        rows = round(self.layout.extent[1] * k) - 1 - np.floor(states[:, 1] * k).astype(np.int64)
+        return rows, np.floor(states[:, 0] * k).astype(np.int64)
+
+    @staticmethod
+    def _oriented(img: np.ndarray) -> np.ndarray:
+        """An image indexed [axis 0, axis 1] as ``show`` draws it: axis 0 across, axis 1 up."""
+        return np.ascontiguousarray(img.transpose(1, 0, 2)[::-1])
 
     def _pixel_centres(self) -> tuple[np.ndarray, np.ndarray]:
         """State coordinates of the pixel centres along axis 0 (rows) and axis 1 (columns)."""

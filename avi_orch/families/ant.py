@@ -181,6 +181,11 @@ class AntFamily(Family):
     blocked_moves = False
     map_module = "avi_orch.families.ant_map"
 
+    def gym_env(self, task: Task) -> tuple[str, dict[str, Any]]:
+        goal = task.regions.regions[task.regions.goal]
+        return f"avi_orch/{task.env.maze}-v0", {"goal": (tuple(goal.low), tuple(goal.high)), "horizon": task.horizon,
+                                                "max_episode_steps": task.horizon + 1}
+
     def parse(self, raw: dict[str, Any]) -> EnvSection:
         env = build(AntEnvConfig, raw.get("env", {}), "env.")
         region_spec = check_keys(raw.get("regions", {}), "regions.", {"kind"})

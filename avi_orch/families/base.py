@@ -190,6 +190,11 @@ class Problem(ABC):
         """Next states and collisions; ``reject_blocked``: a blocked move leaves the state where it was
         and is no collision (HIRO's rooms)."""
 
+    def obs_position(self, obs: np.ndarray) -> np.ndarray:
+        """The positions (the coordinates regions are boxes over) of observations ``obs`` (n, obs_dim):
+        their first two coordinates; a family whose observations do not start with them overrides it."""
+        return obs[:, :2]
+
     @abstractmethod
     def goal_space(self, position_range: float) -> np.ndarray:
         """Bounds of a relative subgoal over the first ``len`` observation coordinates (HIRO), the
@@ -265,3 +270,8 @@ class Family(ABC):
     @abstractmethod
     def problem(self, spec: dict[str, Any]) -> Problem:
         """The ``Problem`` of a spec (called in workers; cached per process by the stages)."""
+
+    def gym_env(self, task: Task) -> tuple[str, dict[str, Any]]:
+        """The registered Gymnasium id of the task's final-task env and its ``gym.make`` keyword
+        arguments (``avi_orch.HierarchicalPolicy.make_env``); a family without one says so."""
+        raise NotImplementedError(f"the {self.name} family registers no Gymnasium env for its tasks")

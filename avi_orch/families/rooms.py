@@ -250,6 +250,12 @@ class RoomsFamily(Family):
     def spaces(self, section: EnvSection) -> Spaces:
         return Spaces(2, 2, 2, 2, section.option_horizon, section.horizon)  # the state is the position
 
+    def gym_env(self, task: Task) -> tuple[str, dict[str, Any]]:
+        regions = task.regions
+        return "avi_orch/Rooms-v0", {"layout": task.env.layout, "regions": regions,
+                                     "initial": regions.names[regions.initial], "goal": regions.names[regions.goal],
+                                     "horizon": task.horizon, "max_episode_steps": task.horizon + 1}
+
     def problem_spec(self, task: Task) -> dict[str, Any]:
         env: RoomsEnvironment = task.env
         # the numpy engine computes what every key before the compiled engine computed: same identity

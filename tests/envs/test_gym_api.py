@@ -107,10 +107,13 @@ def test_rooms_renders_an_rgb_frame():
     frame = env.render()
     k = RoomsEnv.RENDER_SCALE
     extent = builtin_layout("nine-rooms").extent
-    assert frame.shape == (extent[0] * k, extent[1] * k, 3) and frame.dtype == np.uint8
+    # oriented as `avi-orch show` draws the map: axis 0 across, axis 1 up
+    assert frame.shape == (extent[1] * k, extent[0] * k, 3) and frame.dtype == np.uint8
 
     def pixel(frame: np.ndarray, s) -> tuple[int, ...]:
-        return tuple(int(c) for c in frame[int(s[0] * k), int(s[1] * k)])
+        row, col = env.unwrapped.to_pixels(np.array([s]))
+        assert (row[0], col[0]) == (extent[1] * k - 1 - int(s[1] * k), int(s[0] * k))
+        return tuple(int(c) for c in frame[row[0], col[0]])
 
     assert pixel(frame, obs) == RoomsEnv.AGENT
     assert pixel(frame, [4.0, 4.0]) == RoomsEnv.FREE  # the middle of room (0, 0)

@@ -50,9 +50,10 @@ def curves_of(ev: pd.DataFrame, x: str = "samples", y: str = "success", bands: s
     """Per task and round of an evaluations table with a ``task`` column (one curve per task, in order of
     appearance): mean and std over the task's runs (seeds), truncated to the shortest run.
 
-    A point (0, 0) is prepended to every curve, as in the paper's figures. ``bands``: ``"std"``, x is
-    the mean over runs and the band mean ± std; ``"paper"``, as the paper draws them (facts §7.3), x is
-    the maximum over runs and the band mean ± 0.5 std. ``band`` is the band's half-width.
+    Only measured points are drawn (the paper's figures also start each curve at an unmeasured
+    (0, 0)). ``bands``: ``"std"``, x is the mean over runs and the band mean ± std; ``"paper"``, as the
+    paper draws them (facts §7.3), x is the maximum over runs and the band mean ± 0.5 std. ``band`` is
+    the band's half-width.
     """
     if bands not in BANDS:
         raise ValueError(f"bands: {bands!r} is not one of {', '.join(BANDS)}")
@@ -63,8 +64,6 @@ def curves_of(ev: pd.DataFrame, x: str = "samples", y: str = "success", bands: s
     for task, group in ev.groupby("task", sort=False):
         last = group.groupby("run").iteration.max().min()
         group = group[group.iteration <= last]
-        rows.append({"task": task, "iteration": 0, "x": 0.0, "y_mean": 0.0, "y_std": 0.0, "band": 0.0,
-                     "n_runs": group.run.nunique()})
         for it, g in group.groupby("iteration"):
             std = float(g[ycol].std(ddof=0))
             rows.append({"task": task, "iteration": int(it), "x": float(getattr(g[x], x_of)()),
@@ -112,17 +111,15 @@ def transfer_data(store: Store, learning_runs: list[str], transfer_runs: list[st
 
 def transfer_of(learning_ev: pd.DataFrame, transfer_ev: pd.DataFrame, bands: str = "std") -> pd.DataFrame:
     """Facts §7.3 (d): the first (up to 3) rounds of A-AVI learning a task (``learning_ev``, with a
-    ``task`` column), and the transfer (``transfer_ev``): 0 at x = 0, then flat at the mean success of
-    the transfer runs (R-AVI with reused options) from their mean sample count on, out to the learning
-    curve's last x."""
+    ``task`` column), and the transfer (``transfer_ev``): flat at the mean success of the transfer runs
+    (R-AVI with reused options) from their mean sample count on, out to the learning curve's last x."""
     learning = curves_of(learning_ev, "samples", "success", bands)
     learning = learning[learning.iteration <= 3]
     t = transfer_ev
     x_t, y_t = float(getattr(t.samples, BANDS[bands][0])()), float(t.success_rate.mean())
     band = BANDS[bands][1] * float(t.success_rate.std(ddof=0))
     x_end = max(float(learning.x.max()), x_t)
-    rows = [{"curve": "transfer", "x": 0.0, "y_mean": 0.0, "band": 0.0},
-            {"curve": "transfer", "x": x_t, "y_mean": y_t, "band": band},
+    rows = [{"curve": "transfer", "x": x_t, "y_mean": y_t, "band": band},
             {"curve": "transfer", "x": x_end, "y_mean": y_t, "band": band}]
     rows += [{"curve": "learning", "x": r.x, "y_mean": r.y_mean, "band": r.band} for r in learning.itertuples()]
     return pd.DataFrame(rows)

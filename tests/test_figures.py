@@ -71,10 +71,11 @@ def test_transfer_figure_is_the_learning_curve_against_a_step_at_the_transfer_su
     ev = store.table("evaluations")
     t = ev[ev.run.isin(transfers)]
     step = data[data.curve == "transfer"]
-    np.testing.assert_allclose(step.x.iloc[:2], [0.0, t.samples.mean()])
-    np.testing.assert_allclose(step.y_mean, [0.0, t.success_rate.mean(), t.success_rate.mean()])
+    np.testing.assert_allclose(step.x.iloc[:1], [t.samples.mean()])
+    np.testing.assert_allclose(step.y_mean, [t.success_rate.mean(), t.success_rate.mean()])
     curve = data[data.curve == "learning"]
-    assert len(curve) == 4 and curve.x.iloc[-1] == step.x.iloc[-1]  # (0, 0) and 3 rounds; the step reaches its end
+    assert len(curve) == 3 and curve.x.iloc[-1] == step.x.iloc[-1]  # 3 measured rounds; the step reaches its end
+    assert (curve.x > 0).all()  # no unmeasured (0, 0)
     with pytest.raises(ValueError, match="no evaluations for run"):
         plot_transfer(store, learning, ["nope"], tmp_path / "x.png")
 

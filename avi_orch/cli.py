@@ -43,6 +43,7 @@ from avi_orch.store.objects import is_remote, local_path
 from avi_orch.store.payloads import payload_path
 from avi_orch.tables import TABLES, ResultStore, open_store, table
 from avi_orch.task import Task, TaskError, apply_overrides, load_task, parse_task, task_from_dict
+from avi_orch.tracking import TrackingError, check_tensorboard
 
 
 def _remember_catalog(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
@@ -175,6 +176,8 @@ def _execution_options(f):
                      help="TD3 env steps between within-job checkpoints (0: none).")(f)
     f = click.option("--max-attempts", type=int, default=3, show_default=True,
                      help="Attempts per job before the run fails.")(f)
+    f = click.option("--tensorboard", metavar="DIR",
+                     help="Write TensorBoard scalars under DIR/<run> as jobs finish (tensorboard --logdir DIR).")(f)
     return f
 
 
@@ -196,6 +199,11 @@ def _check_options(name: str | None, seed: int | None, execution: dict[str, obje
         _fail(str(exc))
     if execution.get("dask") is not None and (problem := check_dask(str(execution["dask"]))):
         _fail(problem)
+    if execution.get("tensorboard") is not None:
+        try:
+            check_tensorboard(str(execution["tensorboard"]))
+        except TrackingError as exc:
+            _fail(str(exc))
 
 
 def _store(path: str, create: bool = False, readonly: bool = False) -> ResultStore:

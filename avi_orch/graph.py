@@ -42,6 +42,7 @@ class AAVI:
         self.options = [(q, j, t) for q, out in enumerate(task.edges) for j, t in enumerate(out)]
         self.learner = LEARNERS.get(task.learner_kind)
         self._identities: dict[str, str] = {}  # store key -> identity, for the keys this graph made
+        self.on_round: Callable[[int, pd.Series, float], None] | None = None  # e.g. a TensorBoard tracker
 
     def _identity_of(self, key: str | None) -> str | None:
         if key is None:
@@ -124,8 +125,11 @@ class AAVI:
 
     def _report(self, ev: JobSpec, rounds: int) -> None:
         row = self.store.read(ev.key).iloc[0]
+        wall = self.scheduler.wall_of(ev.key)
         self.echo(f"round {ev.round:>2}/{rounds}  samples {int(row.samples):>11,}  success {row.success_rate:.3f}  "
-                  f"return {row.discounted_return:.3f}  wall {self.scheduler.wall_of(ev.key):6.1f}s  plan {row.plan}")
+                  f"return {row.discounted_return:.3f}  wall {wall:6.1f}s  plan {row.plan}")
+        if self.on_round is not None:
+            self.on_round(ev.round, row, wall)
 
     def _evaluate(self, plan: JobSpec, policies: list[str], samples: int, i: int, rounds: int) -> None:
         ev = self._evaluation(plan, policies, samples, i)

@@ -40,10 +40,10 @@ def describe(record: dict[str, Any]) -> str:
 
 
 def progress_printer(echo: Echo, tty: bool, per_round: int | None = None) -> Callable[[str, Any, int, int], None]:
-    """Live job progress of the training batches: a bar on a terminal, a line per finished job (and
-    per tenth of a long job) otherwise. ``per_round``: count each round's train jobs against this
-    many, not against the batch's jobs (a batch also holds the round's evaluation; a pipelined run is
-    one batch of all rounds)."""
+    """Live job progress of the training batches: a bar on a terminal; otherwise a line per tenth of a
+    long job and one at its end (short jobs print nothing: each round's summary line says what they
+    did). ``per_round``: count each round's train jobs against this many, not against the batch's jobs
+    (a batch also holds the round's evaluation; a pipelined run is one batch of all rounds)."""
     bars: dict[int, tqdm] = {}  # round -> its training bar
     shown: dict[str, int] = {}  # job key -> tenths of its progress already printed (non-terminal output)
     running: dict[str, str] = {}  # job key -> its latest progress, for the bar's postfix
@@ -77,7 +77,8 @@ def progress_printer(echo: Echo, tty: bool, per_round: int | None = None) -> Cal
             if tenth > shown.get(spec.key, 0):
                 shown[spec.key] = tenth
                 echo(f"  round {spec.round} train {done}/{total} {spec.edge}: {describe(record)}")
-        elif done == total or what == "done":
+        elif spec.key in shown:  # the end of a job whose progress was shown; short jobs print nothing
+            shown.pop(spec.key)
             echo(f"  round {spec.round} train {done}/{total} {what:6} {spec.edge}")
 
     return on_event

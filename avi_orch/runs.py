@@ -32,6 +32,7 @@ from avi_orch.store.catalog import catalog_json
 from avi_orch.store.locks import file_lock, store_lock
 from avi_orch.store.payloads import NO_SPACE
 from avi_orch.task import WHOLE_TASK, Task, TaskError, apply_overrides, parse_task, task_from_dict
+from avi_orch.tracking import TensorBoardTracker, TrackingError, check_tensorboard
 
 Echo = Callable[[str], None]
 
@@ -118,6 +119,7 @@ class RunRequest:
     max_attempts: int = 3
     options_from: str | None = None  # reuse another run's final options
     tty: bool = False
+    tensorboard: str | None = None  # a folder for TensorBoard event files (``tracking``)
 
 
 def execute_run(req: RunRequest, echo: Echo) -> tuple[str, pd.DataFrame]:
@@ -153,6 +155,11 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
                  distribution: str | None,
                  factory: Callable[[], Executor], n_workers: int) -> tuple[str, pd.DataFrame]:
     store = req.store
+    if req.tensorboard:
+        try:
+            check_tensorboard(req.tensorboard)  # before anything is written
+        except TrackingError as exc:
+            raise RunError(str(exc)) from None
     origin = json.dumps({"run": req.options_from, "algorithm": task.algorithm}) if req.options_from else None
     with run_lock(store, run):
         offset = prepare_run(store, task, run, req.force, origin)
@@ -167,12 +174,21 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
         # the counter runs over a round's train jobs only (a batch also holds the evaluation, and a
         # pipelined batch all rounds)
         per_round = n_options * task.avi.train_chunks
-        scheduler = Scheduler(store, run, factory, clock_offset=offset,
-                              on_event=progress_printer(echo, req.tty, per_round),
+        printer = progress_printer(echo, req.tty, per_round)
+        tracker = TensorBoardTracker(req.tensorboard, run, store) if req.tensorboard else None
+
+        def on_event(what: str, outcome: Any, done: int, total: int) -> None:
+            printer(what, outcome, done, total)
+            if tracker is not None:
+                tracker.on_event(what, outcome, done, total)
+
+        scheduler = Scheduler(store, run, factory, clock_offset=offset, on_event=on_event,
                               job_timeout=req.job_timeout, checkpoint_every=req.checkpoint_every,
                               checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts,
                               slots=None if req.dask else n_workers + 1 if n_workers else 1)
         graph = job_graph(task, store, scheduler, echo)
+        if tracker is not None:
+            graph.on_round = tracker.on_round
 
         def disk_full(detail: str) -> DiskFull:
             """A full disk interrupts the run (it is not the job's fault): free what the killed workers left
@@ -210,6 +226,9 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
                 raise disk_full(detail) from None
             store.set_status(run, "interrupted")
             raise
+        finally:
+            if tracker is not None:
+                tracker.close()
         scheduler.close()
         store.set_status(run, "done")
     return run, evaluations

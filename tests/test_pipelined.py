@@ -119,8 +119,14 @@ def test_progress_counts_each_round_by_itself():
     """A pipelined run is one batch of every round: each round's train jobs count against that round's."""
     lines: list[str] = []
     show = progress_printer(lines.append, False, per_round=2)
+    halfway = {"done": 5, "total": 10, "unit": "iterations", "success": 0.5}
     for i, r in enumerate([1, 2, 1], start=1):
         spec = SimpleNamespace(kind="train", round=r, edge=f"e{i}", key=str(i))
+        show("progress", SimpleNamespace(spec=spec, meta=halfway), i, 9)  # a long job: its progress shows
         show("done", SimpleNamespace(spec=spec, meta={}), i, 9)
-    assert [line.split()[3] for line in lines] == ["1/2", "1/2", "2/2"]
-    assert [line.split()[1] for line in lines] == ["1", "2", "1"]
+    ends = [line for line in lines if " done " in line]
+    assert [line.split()[3] for line in ends] == ["1/2", "1/2", "2/2"]
+    assert [line.split()[1] for line in ends] == ["1", "2", "1"]
+    assert len(lines) == 6  # a progress line and an end line per job
+    show("done", SimpleNamespace(spec=SimpleNamespace(kind="train", round=2, edge="e4", key="4"), meta={}), 4, 9)
+    assert len(lines) == 6  # a short job (no progress shown) prints nothing

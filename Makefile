@@ -12,7 +12,7 @@ EXP_ROUNDS     ?= 4
 EXP_ITERATIONS ?= 100
 EXP_OUT        ?= $(STORE)/reports
 
-.PHONY: install pipeline test lint bench experiments clean-store
+.PHONY: install pipeline test lint typecheck wheel-check examples bench experiments clean-store
 
 install: $(VENV)/.installed
 
@@ -33,6 +33,18 @@ test: install
 
 lint: install
 	$(BIN)/ruff check .
+
+# the public API (avi_orch.api, task, tables, ...; the files are listed in pyproject.toml's [tool.mypy])
+typecheck: install
+	$(BIN)/mypy
+
+# the built wheel installs into a fresh virtualenv and runs `avi-orch check`
+wheel-check: install
+	bash bench/wheel_check.sh
+
+# the Python API end to end (examples/quickstart.py: task, run, curve, policy, video; under examples/out/)
+examples: install
+	$(BIN)/python examples/quickstart.py
 
 bench: install
 	$(BIN)/python bench/rooms_bench.py --store $(STORE)/bench

@@ -356,14 +356,14 @@ def fit_options(task: Task, source: Task, available: dict[str, str], run: str, e
 
 def sweep_tasks(base: Task, seeds: list[int], overrides: list[str], origin: str) -> list[tuple[str, Task]]:
     """The runs of a sweep, as data: each seed (the task's top-level ``seed``) and ``--set`` override
-    changes the parsed document, never the file's text."""
+    changes the parsed document, never the file's text. Names follow ``run``'s: seed 0 has no suffix."""
     document = apply_overrides(base.document, overrides)
     suffix = "".join(f"-{o.split('=')[0].split('.')[-1]}{o.split('=', 1)[1]}" for o in overrides)
     suffix = re.sub(r"[^A-Za-z0-9._-]+", "", suffix)  # a run name is a folder name
     out = []
     for seed in seeds:
         task = task_from_dict(document | {"seed": seed}, f"{origin} (seed {seed})")
-        out.append((f"{task.name}{suffix}-seed{seed}", task))
+        out.append((f"{task.name}{suffix}" + (f"-seed{seed}" if seed else ""), task))  # as ``run`` names it
     return out
 
 

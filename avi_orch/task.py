@@ -185,7 +185,7 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
     if "name" not in raw:
         raise TaskError("name: missing; give the task a name, e.g. name = \"nine-rooms\"")
     name = check_name(raw["name"], "name")
-    seed = check_number(raw.get("seed", 0), "seed", {"ge": 0}, whole=True)
+    seed = int(check_number(raw.get("seed", 0), "seed", {"ge": 0}, whole=True))
     algorithm = raw.get("algorithm", "a-avi")
     if algorithm not in ALGORITHMS:
         raise TaskError(f"algorithm: unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")

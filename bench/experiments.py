@@ -92,6 +92,7 @@ def budget(stem: str, args: argparse.Namespace) -> list[str]:
 def sweep(stem: str, args: argparse.Namespace, out: Path) -> list[str]:
     """Run (or resume) a task's sweep; its run names."""
     from avi_orch.cli import _seeds
+    from avi_orch.runs import sweep_tasks
     from avi_orch.task import load_task
 
     path, overrides = task_file(stem, out), budget(stem, args)
@@ -99,9 +100,7 @@ def sweep(stem: str, args: argparse.Namespace, out: Path) -> list[str]:
            *[x for o in overrides for x in ("--set", o)]] + (["--workers", str(args.workers)] if args.workers else [])
     print(f"== {stem}: {' '.join(cmd[3:])}", flush=True)
     subprocess.run(cmd, check=True)
-    suffix = re.sub(r"[^A-Za-z0-9._-]+", "", "".join(f"-{o.split('=')[0].split('.')[-1]}{o.split('=', 1)[1]}"
-                                                      for o in overrides))
-    return [f"{load_task(path).name}{suffix}-seed{s}" for s in _seeds(args.seeds)]
+    return [name for name, _ in sweep_tasks(load_task(path), _seeds(args.seeds), list(overrides), str(path))]
 
 
 def transfer(options_runs: list[str], args: argparse.Namespace) -> list[str]:

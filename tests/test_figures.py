@@ -121,7 +121,7 @@ def test_sweep_interleaves_runs_on_one_pool(tmp_path):
     assert res.exit_code == 0, res.output
     s = open_store(store)
     runs = sorted(s.table("runs").run)
-    assert runs == ["four-rooms-tiny-rounds2-seed0", "four-rooms-tiny-rounds2-seed1"]
+    assert runs == ["four-rooms-tiny-rounds2", "four-rooms-tiny-rounds2-seed1"]  # named as `run` names them
     jobs = s.table("jobs")
     first, second = sorted((jobs[jobs.run == r] for r in runs), key=lambda j: j.end.max())
     # interleaved: the second run's jobs started before the first run had finished

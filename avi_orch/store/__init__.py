@@ -11,6 +11,7 @@ from avi_orch.store.payloads import (
     ArtifactRef,
     ChecksumError,
     DiskFull,
+    PayloadError,
     StoreError,
     StoreUnavailable,
     is_disk_full,
@@ -18,5 +19,5 @@ from avi_orch.store.payloads import (
     write_payload,
 )
 
-__all__ = ["PRUNED", "Arrays", "ArtifactRef", "ChecksumError", "DiskFull", "Store", "StoreError", "StoreUnavailable",
-           "is_disk_full", "read_payload", "write_payload"]
+__all__ = ["PRUNED", "Arrays", "ArtifactRef", "ChecksumError", "DiskFull", "PayloadError", "Store", "StoreError",
+           "StoreUnavailable", "is_disk_full", "read_payload", "write_payload"]

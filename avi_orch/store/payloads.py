@@ -47,6 +47,11 @@ NO_SPACE = os.strerror(errno.ENOSPC)  # "No space left on device": what a job's 
 _FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
+class PayloadError(StoreError):
+    """A payload the store would write but could not read back safely (a learner's state holding a
+    numpy array, say): refused at write time."""
+
+
 class DiskFull(StoreError):
     """A write failed because the store's filesystem is full (or over its quota); ``detail`` says which."""
 
@@ -100,6 +105,8 @@ def write_payload(root: str | Path, kind: str, key: str, payload: pd.DataFrame |
     """
     root = Path(root)
     fmt = "parquet" if isinstance(payload, pd.DataFrame) else "npz" if isinstance(payload, Arrays) else "torch"
+    if fmt == "torch":
+        check_torch_payload(payload, kind)  # refused now, not on read (where it would pass for damage)
     rel = object_path(kind, key, fmt)
     final = root / rel
     tmp = root / "tmp" / f"{key}.{os.getpid()}.{time.monotonic_ns()}{FORMATS[fmt]}"  # pid: see clean_tmp
@@ -124,6 +131,34 @@ def write_payload(root: str | Path, kind: str, key: str, payload: pd.DataFrame |
             raise DiskFull(f"writing {rel}: {NO_SPACE}") from None
         raise
     return ArtifactRef(key, kind, fmt, rel, sha256_of(final), final.stat().st_size)
+
+
+_SAFE_LEAVES = (str, bytes, int, float, complex, bool, type(None))
+
+
+def check_torch_payload(payload: Any, kind: str, where: str = "") -> None:
+    """``PayloadError`` unless ``torch.load(weights_only=True)`` can read ``payload`` back: tensors,
+    plain Python values and dict/list/tuple/set of them. A numpy array or scalar in a learner's state
+    is the usual slip; it is named with its place in the state."""
+    import torch
+
+    if isinstance(payload, (torch.Tensor, torch.Size, torch.dtype, torch.device, *_SAFE_LEAVES)):
+        return
+    if isinstance(payload, dict):
+        for key, value in payload.items():
+            if not isinstance(key, (str, int)):
+                raise PayloadError(f"{kind} payload{where}: key {key!r} is a {type(key).__name__}; use str or int keys")
+            check_torch_payload(value, kind, f"{where}[{key!r}]")
+        return
+    if isinstance(payload, (list, tuple, set, frozenset)):
+        for i, value in enumerate(payload):
+            check_torch_payload(value, kind, f"{where}[{i}]")
+        return
+    kind_of = f"{type(payload).__module__}.{type(payload).__qualname__}"
+    fix = "torch.from_numpy(x) (or .item() for a scalar)" if type(payload).__module__ == "numpy" else \
+        "a tensor or a plain Python value"
+    raise PayloadError(f"{kind} payload{where}: a {kind_of}, which torch.load(weights_only=True) refuses to read; "
+                       f"store it as {fix}")
 
 
 def write_file(root: str | Path, target: Path, data: bytes) -> None:

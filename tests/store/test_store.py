@@ -1,13 +1,15 @@
 import os
+import re
 import subprocess
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
 
 from avi_orch import Store
 from avi_orch.keys import identity as artifact_key
-from avi_orch.store import ChecksumError, read_payload, write_payload
+from avi_orch.store import ChecksumError, PayloadError, read_payload, write_payload
 
 
 def test_key_depends_on_content_not_on_names():
@@ -60,6 +62,22 @@ def test_torch_payloads_load_weights_only(tmp_path):
     Store(tmp_path)
     ref = write_payload(tmp_path, "policy", "1" * 32, {"w": torch.arange(4.0)})
     assert torch.equal(read_payload(tmp_path, ref)["w"], torch.arange(4.0))
+
+
+@pytest.mark.parametrize(("state", "place"), [
+    ({"w": torch.zeros(2), "stats": {"mean": np.zeros(3)}}, "['stats']['mean']: a numpy.ndarray"),
+    ({"steps": np.int64(3)}, "['steps']: a numpy.int64"),
+    ({"buffers": [torch.zeros(1), np.ones(2)]}, "['buffers'][1]: a numpy.ndarray"),
+])
+def test_a_state_torch_cannot_read_back_is_refused_when_written(tmp_path, state, place):
+    """A learner state holding numpy values would be written, then refused on read as if damaged."""
+    key = artifact_key("policy", {"state": place}, {})
+    with pytest.raises(PayloadError, match=re.escape(place)) as info:
+        write_payload(tmp_path, "policy", key, state)
+    assert "torch.from_numpy" in str(info.value) and "\n" not in str(info.value)
+    assert not any(p.is_file() for p in tmp_path.rglob("*"))  # nothing written, not even a temporary file
+    ok = {"w": torch.zeros(2), "meta": {"n": 3, "name": "x", "shape": (2, 3), "none": None}}
+    assert read_payload(tmp_path, write_payload(tmp_path, "policy", key, ok))["meta"] == ok["meta"]
 
 
 def test_lookup_by_key_and_tables(tmp_path):

@@ -39,7 +39,7 @@ from avi_orch.config import (
     shown,
 )
 from avi_orch.families import FAMILIES
-from avi_orch.families.base import Spaces
+from avi_orch.families.base import BASELINE_MEMBERS, Spaces, missing_members
 from avi_orch.learners import LEARNERS
 from avi_orch.regions import Edges, RegionSet, reachable
 
@@ -259,6 +259,14 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
     if algorithm == "flat":  # its one option runs the whole final task (baselines.flat)
         spaces = replace(spaces, option_horizon=section.horizon)
     check_memory(job_memory(task, spaces), memory_limit())
+    if algorithm in BASELINE_MEMBERS and not type(family).__module__.startswith("avi_orch."):
+        # a plug-in family that lists a baseline must step the final task for it: said here, once,
+        # rather than by a worker's NotImplementedError
+        missing = missing_members(family.problem(task.problem()), algorithm)
+        if missing:
+            members = ", ".join(f"Problem.{m}" for m in missing)
+            raise TaskError(f"algorithm: {algorithm} steps the final task through {members}, which the {kind} "
+                            "family does not implement; use algorithm = \"a-avi\"")
     return task
 
 

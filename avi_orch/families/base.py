@@ -172,33 +172,47 @@ class Problem(ABC):
 
     # The final task stepped B episodes at a time, for the whole-task baselines whose policies keep
     # their own memory (SpectRL's monitor, HIRO's subgoal) and so cannot run through task_rollouts.
-    @abstractmethod
+    # Optional: A-AVI never calls them; a family that lists "spectrl" or "hiro" in its algorithms must
+    # give them (``BASELINE_MEMBERS``, checked when such a task is parsed).
     def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         """Simulator states of B episodes from start samples."""
+        raise NotImplementedError(f"{type(self).__name__}.sim_reset")
 
-    @abstractmethod
     def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
         """What a policy observes of the states after ``t`` steps."""
+        raise NotImplementedError(f"{type(self).__name__}.sim_observe")
 
-    @abstractmethod
     def sim_position(self, state: np.ndarray) -> np.ndarray:
         """The states' (x, y): what regions and reach goals are made of."""
+        raise NotImplementedError(f"{type(self).__name__}.sim_position")
 
-    @abstractmethod
     def sim_step(self, state: np.ndarray, actions: np.ndarray,
                  reject_blocked: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Next states and collisions; ``reject_blocked``: a blocked move leaves the state where it was
         and is no collision (HIRO's rooms)."""
+        raise NotImplementedError(f"{type(self).__name__}.sim_step")
 
     def obs_position(self, obs: np.ndarray) -> np.ndarray:
         """The positions (the coordinates regions are boxes over) of observations ``obs`` (n, obs_dim):
         their first two coordinates; a family whose observations do not start with them overrides it."""
         return obs[:, :2]
 
-    @abstractmethod
     def goal_space(self, position_range: float) -> np.ndarray:
         """Bounds of a relative subgoal over the first ``len`` observation coordinates (HIRO), the
         position's ±``position_range`` first."""
+        raise NotImplementedError(f"{type(self).__name__}.goal_space")
+
+
+# What each whole-task baseline calls on a family's Problem beyond what A-AVI needs.
+BASELINE_MEMBERS: dict[str, tuple[str, ...]] = {
+    "spectrl": ("sim_reset", "sim_observe", "sim_position", "sim_step"),
+    "hiro": ("sim_reset", "sim_observe", "sim_position", "sim_step", "goal_space"),
+}
+
+
+def missing_members(problem: Problem, algorithm: str) -> list[str]:
+    """The members ``algorithm`` needs that ``problem``'s class leaves at the base's default."""
+    return [m for m in BASELINE_MEMBERS.get(algorithm, ()) if getattr(type(problem), m) is getattr(Problem, m)]
 
 
 class StartStates:

@@ -21,6 +21,8 @@ import pandas as pd
 import tomli_w
 
 from avi_orch.config import INT64_MAX, check_name, check_number
+from avi_orch.dask_executor import check_dask
+from avi_orch.executors import default_workers, process_pool, terminate_workers
 from avi_orch.families import FAMILIES
 from avi_orch.progress import setup_logging
 from avi_orch.reports import TABLE_LIMIT, bound_report, evaluation_summary, format_table
@@ -35,7 +37,6 @@ from avi_orch.runs import (
     run_sweep,
     sweep_tasks,
 )
-from avi_orch.scheduler import check_dask, default_workers, process_pool, terminate_workers
 from avi_orch.store import PRUNED, DiskFull, StoreError, StoreUnavailable
 from avi_orch.store.catalog import catalog_json
 from avi_orch.store.layout import MARKER, contents, unmake

@@ -21,11 +21,13 @@ import pandas as pd
 
 from avi_orch.baselines.flat import Flat
 from avi_orch.config import check_name
+from avi_orch.dask_executor import connect_dask
+from avi_orch.executors import InlineExecutor, default_workers, process_pool
 from avi_orch.graph import AAVI, expected_jobs, option_name
 from avi_orch.learners import LEARNERS
 from avi_orch.progress import describe, progress_printer
 from avi_orch.regions import reachable
-from avi_orch.scheduler import InlineExecutor, JobFailed, Scheduler, connect_dask, default_workers, process_pool
+from avi_orch.scheduler import JobFailed, Scheduler
 from avi_orch.stages import STAGES
 from avi_orch.store import DiskFull, Store, StoreError, is_disk_full
 from avi_orch.store.catalog import catalog_json

@@ -1,0 +1,200 @@
+"""Where jobs run: a local process pool (spawn start method, safe with torch and MuJoCo; one
+BLAS/torch thread per worker) or ``InlineExecutor`` (every job in the calling process), and how the
+coordinator tells which worker ran which job when a worker dies."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing as mp
+import multiprocessing.connection
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any
+
+from avi_orch.stages import JobResult, JobSpec
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
+               "VECLIB_MAXIMUM_THREADS")
+
+
+def init_worker(parent: int) -> None:
+    """Worker set-up: one BLAS and one torch thread, no SIGINT, and exit when the coordinator dies.
+
+    Ctrl-C reaches the whole process group; the coordinator alone decides what
+    stops. A coordinator killed with SIGKILL cannot clean up, so each worker
+    watches its parent and exits on its own instead of living on as an orphan.
+    """
+    for var in THREAD_VARS:
+        os.environ[var] = "1"
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked since the spawn (_WorkerProcess)
+    import torch
+
+    torch.set_num_threads(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+class InlineExecutor(Executor):
+    """Runs each job in the calling process at submit time (``--workers 0``).
+
+    Torch is pinned to one thread here too, as in a worker: the jobs' small batches gain nothing
+    from more, and spare threads spinning against busy cores made a TD3 update 30x slower.
+    """
+
+    def __init__(self) -> None:
+        pin_torch_threads()
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
+        """Run ``fn`` now. Ctrl-C and SIGTERM (``KeyboardInterrupt``) stop it at once and propagate:
+        they are not a job's failure."""
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except Exception as exc:
+            future.set_exception(exc)
+        return future
+
+
+class _WorkerProcess(mp.context.SpawnProcess):
+    """A spawned worker that starts with SIGINT blocked: a Ctrl-C that reached a worker still importing
+    printed a stray traceback. The signal mask survives fork and exec, so the child cannot see SIGINT
+    until ``init_worker`` ignores it and unblocks it (a pending one is then discarded). Blocking, not
+    ignoring, in the coordinator: a Ctrl-C during the spawn stays pending there and is handled after."""
+
+    def start(self) -> None:
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            with _main_hidden():
+                super().start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+@contextlib.contextmanager
+def _main_hidden() -> Iterator[None]:
+    """Hide the coordinator's ``__main__`` while a worker is spawned. Spawn would import it again in
+    the worker (as ``__mp_main__``), which runs a script's top level again, and a script that calls
+    ``avi_orch.run`` without an ``if __name__ == "__main__"`` guard would start a pool in every worker.
+    Workers run avi_orch's jobs, whose functions and plug-ins they import by module name."""
+    main = sys.modules.get("__main__")
+    if main is None:
+        yield
+        return
+    saved = {name: main.__dict__[name] for name in ("__file__", "__spec__") if name in main.__dict__}
+    main.__dict__.pop("__file__", None)
+    main.__spec__ = None
+    try:
+        yield
+    finally:
+        main.__dict__.pop("__spec__", None)
+        main.__dict__.update(saved)
+
+
+class _SpawnContext(mp.context.SpawnContext):
+    Process = _WorkerProcess
+
+
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    # Children inherit the environment at spawn, before they import numpy.
+    for var in THREAD_VARS:
+        os.environ[var] = "1"
+    return ProcessPoolExecutor(max_workers=workers, mp_context=_SpawnContext(), initializer=init_worker,
+                               initargs=(os.getpid(),))
+
+
+def terminate_workers(executor: Executor | None) -> None:
+    """Kill a process pool's workers now (they keep within-job checkpoints) and reap them."""
+    processes = getattr(executor, "_processes", None) or {}
+    for proc in list(processes.values()):
+        proc.terminate()
+    for proc in list(processes.values()):
+        proc.join(timeout=5)
+
+
+WORKER_SUFFIX = ".worker"  # progress/<key>.worker: which pool worker runs the job (pid, attempt, since)
+
+
+def worker_file(spec: JobSpec) -> Path:
+    return spec.progress_file.with_suffix(WORKER_SUFFIX)
+
+
+def tracked(fn: Callable[..., JobResult], spec: JobSpec, *args: Any) -> JobResult:
+    """A job in a pool worker: say which process runs it, then run it. A future says nothing of the
+    worker it runs in, so this file is how the coordinator tells, when a worker dies and breaks the
+    pool, which job died with it. A worker that dies leaves it; one that finishes removes it."""
+    path = worker_file(spec)
+    with contextlib.suppress(OSError):  # a folder it cannot write: the job runs, unattributed
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"pid": os.getpid(), "attempt": spec.attempt, "since": time.time()}))
+    try:
+        return fn(spec, *args)
+    finally:
+        with contextlib.suppress(OSError):
+            path.unlink(missing_ok=True)
+
+
+def broke(fut: Future) -> bool:
+    return fut.done() and not fut.cancelled() and isinstance(fut.exception(), BrokenProcessPool)
+
+
+class WorkerDeaths:
+    """Which workers of a process pool were dead when it broke: the ones that broke it.
+
+    A done-callback on each of its futures. The pool's own thread fails every future in flight with
+    ``BrokenProcessPool`` and only then terminates the other workers (CPython's ``terminate_broken``),
+    so the first such callback, run in that thread, sees only the workers that died on their own: those
+    whose sentinel is ready, as the pool itself saw them (a dying process closes it before it can be
+    reaped, so ``is_alive()`` may still say yes). Afterwards every worker is dead (the pool killed the
+    rest), which is why a callback run later in the scheduler's thread (a future that broke before its
+    callback was added) takes nothing."""
+
+    def __init__(self, pool: Executor) -> None:
+        self.pool, self.scheduler_thread = pool, threading.get_ident()
+        self.dead: set[int] | None = None  # None: not seen
+
+    def __call__(self, fut: Future) -> None:
+        if self.dead is not None or threading.get_ident() == self.scheduler_thread or not broke(fut):
+            return
+        processes = list((getattr(self.pool, "_processes", None) or {}).items())
+        try:
+            ended = set(mp.connection.wait([proc.sentinel for _, proc in processes], timeout=0))
+        except (OSError, ValueError):  # a process object already closed: say nothing rather than guess
+            return
+        self.dead = {pid for pid, proc in processes if proc.sentinel in ended}
+
+
+def how_it_died(exitcode: int | None) -> str:
+    """How a worker process ended, for the job log (``killed by SIGKILL``, ``exit status 1``)."""
+    if exitcode is None:
+        return "exit status unknown"
+    if exitcode < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-exitcode).name}"
+    return f"exit status {exitcode}"
+
+
+
+
+def pin_torch_threads() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+

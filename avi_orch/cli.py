@@ -13,6 +13,7 @@ import os
 import signal
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -24,6 +25,7 @@ from avi_orch.config import INT64_MAX, check_name, check_number
 from avi_orch.dask_executor import check_dask
 from avi_orch.executors import default_workers, process_pool, terminate_workers
 from avi_orch.families import FAMILIES
+from avi_orch.learners import LEARNERS
 from avi_orch.progress import setup_logging
 from avi_orch.reports import TABLE_LIMIT, bound_report, evaluation_summary, format_table
 from avi_orch.runs import (
@@ -43,7 +45,7 @@ from avi_orch.store.layout import MARKER, contents, unmake
 from avi_orch.store.objects import is_remote, local_path
 from avi_orch.store.payloads import payload_path
 from avi_orch.tables import TABLES, ResultStore, open_store, table
-from avi_orch.task import Task, TaskError, apply_overrides, load_task, parse_task, task_from_dict
+from avi_orch.task import WHOLE_TASK, Task, TaskError, apply_overrides, load_task, parse_task, task_from_dict
 from avi_orch.tracking import TrackingError, check_tensorboard
 
 
@@ -635,7 +637,10 @@ def runs(store_path: str) -> None:
 @click.argument("task_file", type=click.Path(dir_okay=False))
 @set_option
 @click.option("--resolved", is_flag=True, help="Print every resolved setting (defaults included) as TOML.")
-def check(task_file: str, overrides: tuple[str, ...], resolved: bool) -> None:
+@click.option("--conformance", is_flag=True,
+              help="Also run the conformance kit (avi_orch.testing) on the task's family and learner; it runs by "
+                   "itself when either is a plug-in.")
+def check(task_file: str, overrides: tuple[str, ...], resolved: bool, conformance: bool) -> None:
     """Validate TASK_FILE and print its regions and edges."""
     task = _task(task_file, overrides)
     if resolved:
@@ -646,6 +651,30 @@ def check(task_file: str, overrides: tuple[str, ...], resolved: bool) -> None:
                f"initial {names[task.initial]}, goal {names[task.goal]}")
     for q, out in enumerate(task.edges):
         click.echo(f"  {names[q]} -> {', '.join(names[t] for t in out) or '(sink)'}")
+    plug_ins = [kind for kind, registry in ((task.family, FAMILIES), (task.learner_kind, LEARNERS))
+                if not registry.module_of(kind).startswith("avi_orch.")]
+    if conformance or plug_ins:
+        _conformance(task)
+
+
+def _conformance(task: Task) -> None:
+    """The conformance kit on the task's family and (for option learners) its learner, one line each."""
+    from avi_orch.testing import ConformanceError, check_family, check_learner
+
+    checks = [("family", task.family, check_family)]
+    if task.algorithm not in WHOLE_TASK:
+        checks.append(("learner", task.learner_kind, check_learner))
+    for what, kind, check_one in checks:
+        try:
+            done = check_one(kind, task)
+        except ConformanceError as exc:
+            _fail(f"conformance of {what} {kind!r}: {exc}")
+        except Exception as exc:  # the plug-in's own code failed inside a member: said in one line
+            where = traceback.extract_tb(exc.__traceback__)[-1]
+            first = str(exc).splitlines()[0] if str(exc) else ""
+            _fail(f"conformance of {what} {kind!r}: {type(exc).__name__}: {first} "
+                  f"(at {Path(where.filename).name}:{where.lineno})")
+        click.echo(f"conformance: {what} {kind} ok ({', '.join(done)})")
 
 
 def _toml_ready(value: object) -> object:

@@ -96,5 +96,6 @@ def test_a_broken_family_is_named_in_one_line(registered, tmp_path, family, mess
 
 def test_a_learner_whose_state_the_store_cannot_read_back_is_named(registered):
     registered(LEARNERS, "numpy-ars", NumpyStateLearner)
-    with pytest.raises(ConformanceError, match=r"NumpyStateLearner\.train: the learner state payload\['extra'\]: a numpy"):
+    message = r"NumpyStateLearner\.train: the learner state payload\['extra'\]: a numpy"
+    with pytest.raises(ConformanceError, match=message):
         check_learner("numpy-ars", TINY)

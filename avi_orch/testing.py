@@ -190,7 +190,7 @@ def check_learner(learner: Learner | str, task: Task | str | Path, budget: int =
         _fail(f"{cls}.budget", f"{lrn.budget!r} is not a field of {lrn.config.__name__}", "name the budget field")
     done = ["attributes"]
     problem = FAMILIES.get(task.family).problem(task.problem())
-    config = task.learner if type(task.learner) is lrn.config else lrn.config()
+    config: Any = task.learner if type(task.learner) is lrn.config else lrn.config()
     config = dataclasses.replace(config, **{lrn.budget: budget})
     source, _, target = problem.options[0]
 

@@ -42,9 +42,16 @@ typecheck: install
 wheel-check: install
 	bash bench/wheel_check.sh
 
-# the Python API end to end (examples/quickstart.py: task, run, curve, policy, video; under examples/out/)
+# the Python API end to end (examples/quickstart.py: task, run, curve, policy, video; under examples/out/),
+# then the out-of-tree plug-in of examples/corridor_plugin (a family and a learner) installed, checked
+# and run, and uninstalled again
 examples: install
 	$(BIN)/python examples/quickstart.py
+	$(BIN)/pip install --quiet --no-deps -e examples/corridor_plugin
+	rm -rf examples/out/plugin-store
+	$(BIN)/avi-orch check examples/corridor_plugin/corridor.toml && \
+	  $(BIN)/avi-orch run examples/corridor_plugin/corridor.toml --store examples/out/plugin-store; \
+	  status=$$?; $(BIN)/pip uninstall --quiet -y avi-orch-corridor; exit $$status
 
 bench: install
 	$(BIN)/python bench/rooms_bench.py --store $(STORE)/bench

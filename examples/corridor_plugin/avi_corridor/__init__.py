@@ -1,0 +1,1 @@
+"""An example avi-orch plug-in: ``env.kind = "corridor"`` and ``learner.kind = "cem"``."""

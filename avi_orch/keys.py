@@ -122,6 +122,19 @@ def _tokens(path: Path) -> str:
 
 
 @cache
+def code_version(path: Path) -> str | None:
+    """A module's declared ``code_version = "..."`` (a top-level string), or None. Declared, it stands
+    for the module's code in the fingerprint, as Dagster's ``code_version`` does: edits that keep the
+    numbers need not recompute, and bumping it recomputes on purpose."""
+    for node in ast.parse(path.read_bytes()).body:
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name) \
+                and node.targets[0].id == "code_version" and isinstance(node.value, ast.Constant) \
+                and isinstance(node.value.value, str):
+            return node.value.value
+    return None
+
+
+@cache
 def _file_imports(path: Path, roots: frozenset[str]) -> set[str]:
     return _imports(ast.parse(path.read_bytes()), set(roots))
 
@@ -146,11 +159,13 @@ def module_closure(name: str) -> frozenset[str]:
 
 @cache
 def fingerprint(*modules: str) -> str:
-    """Hash of the code of ``modules`` and everything in ``avi_orch`` they import."""
+    """Hash of the code of ``modules`` and everything in ``avi_orch`` they import (a module that
+    declares a ``code_version`` counts by that string instead of its code)."""
     names = sorted(set().union(*(module_closure(m) for m in modules)))
     h = hashlib.sha256()
     for mod in names:
         path = _module_file(mod)
         assert path is not None
-        h.update(f"{mod}\n{_tokens(path)}\n".encode())
+        version = code_version(path)
+        h.update(f"{mod}\n{_tokens(path) if version is None else 'code_version ' + version}\n".encode())
     return h.hexdigest()[:16]

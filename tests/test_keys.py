@@ -100,6 +100,23 @@ def test_keys_ignore_docstrings_but_not_strings(package_copy):
     assert changed(with_function, fingerprints())  # a string that is a value counts
 
 
+def test_a_declared_code_version_stands_for_the_code(package_copy):
+    _, _, fingerprints, edit = package_copy
+    base = fingerprints()
+    edit("stages/evaluate.py", '\ncode_version = "1"\n')
+    declared = fingerprints()
+    evaluate = {k for k in base if k.startswith("evaluate/")}
+    assert changed(base, declared) == evaluate  # declaring one is a change
+    edit("stages/evaluate.py", "\n_REFACTORED = True\n")
+    assert fingerprints() == declared  # code edits under a declared version change no key
+    edit("stages/evaluate.py", '\ncode_version = "2"\n')  # the last assignment is not the one read
+    assert fingerprints() == declared
+    root = package_copy[0]
+    path = root / "avi_orch" / "stages" / "evaluate.py"
+    path.write_text(path.read_text().replace('code_version = "1"', 'code_version = "1.1"'))
+    assert changed(declared, fingerprints()) == evaluate  # bumping it recomputes
+
+
 def test_a_finished_run_reruns_only_the_stage_whose_code_changed_with_the_same_numbers(package_copy):
     root, python, _, edit = package_copy
     task = root / "tiny.toml"

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from avi_orch.config import check_number
 from avi_orch.families import FAMILIES
 from avi_orch.families.base import Actor, Problem
 from avi_orch.graph import option_name
@@ -154,6 +155,8 @@ def run(task: Task | str | Path, store: str | Path = "artifacts", *, name: str |
     ``tensorboard``: a folder for TensorBoard scalars, written as the jobs finish (``avi_orch.tracking``)."""
     if not isinstance(task, Task):
         task = Task.from_toml(task)
+    if workers is not None:
+        check_number(workers, "workers", {"ge": 0, "le": 1024}, whole=True)
     result_store = open_store(store, create=True)
     result_store.clean_tmp()
     request = RunRequest(task, result_store, name, workers=workers, force=force,
@@ -166,7 +169,9 @@ def load_run(store: str | Path, name: str) -> Run:
     """A run already in ``store``, by name (``avi-orch runs`` lists them)."""
     result_store = open_store(store, readonly=True)
     if result_store.run_info(name) is None:
-        raise RunError(f"no run named {name!r} in {store}; runs: {', '.join(result_store.runs_table().run) or 'none'}")
+        runs = list(result_store.runs_table().run)
+        listed = ", ".join(runs[:10]) + (f" and {len(runs) - 10} more" if len(runs) > 10 else "")
+        raise RunError(f"no run named {name!r} in {store}; runs: {listed or 'none'}")
     return Run(result_store, name)
 
 

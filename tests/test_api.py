@@ -112,6 +112,8 @@ def test_task_replace_uses_the_cli_names():
     (lambda t: t.replace(**{"env.gamma": np.float32(0.9)}), "env.gamma"),
     (lambda t: avi_orch.Task.from_dict(["name"]), "give a dict"),
     (lambda t: avi_orch.run(ROOT / "no-such-task.toml"), "cannot read the task file"),
+    (lambda t: avi_orch.run(t, workers="two"), "workers: must be a whole number"),
+    (lambda t: avi_orch.run(t, workers=-1), "workers: must be"),
 ])
 def test_bad_api_input_is_one_line(call, message):
     task = avi_orch.Task.from_toml(JOBS / "four_rooms_tiny.toml")

@@ -351,12 +351,15 @@ class Budgets:
     the weakest first, ``avi.reallocate_order``), at most one base budget each; the rest waits for a
     later round. Everything is decided from stored outputs, so a resumed run makes the same jobs.
     With ``stop_success = 0`` nothing changes: no job's identity carries a stop rule or a changed
-    budget."""
+    budget. ``stop_scope = "task"`` makes ``stop_success`` the plan's target: each of the L options
+    on the last plan stops at ``stop_success ** (1 / L)``, so their product reaches it."""
 
     def __init__(self, avi: Any, config: dict[str, Any], field: str, n_options: int) -> None:
         self.on = avi.stop_success > 0
         self.success, self.window, self.reallocate = float(avi.stop_success), int(avi.stop_window), avi.reallocate
         self.weakest_first = avi.reallocate_order == "weakest"
+        self.task_scope = avi.stop_scope == "task"
+        self.plan: list[int] = []  # the options on the last plan (``stop_scope = "task"``)
         self.config, self.field, self.base = config, field, int(config[field])
         self.extra = [0] * n_options
         self.prior: list[float | None] = [None] * n_options
@@ -364,7 +367,7 @@ class Budgets:
 
     def copy(self) -> Budgets:
         out = copy.copy(self)
-        out.extra, out.prior = list(self.extra), list(self.prior)
+        out.extra, out.prior, out.plan = list(self.extra), list(self.prior), list(self.plan)
         return out
 
     def learner(self, o: int, chunk: int = 1, chunks: int = 1) -> dict[str, Any]:
@@ -377,9 +380,13 @@ class Budgets:
     def stop(self, o: int) -> dict[str, Any]:
         if not self.on:
             return {}
-        return {"stop": {"success": self.success, "window": self.window, "prior": self.prior[o]}}
+        success = self.success
+        if self.task_scope and o in self.plan:  # the plan's success is the product of its options'
+            success = self.success ** (1.0 / len(set(self.plan)))
+        return {"stop": {"success": success, "window": self.window, "prior": self.prior[o]}}
 
     def next_round(self, metas: list[dict[str, Any]], plan: list[int], success: list[float | None]) -> None:
+        self.plan = list(plan)
         granted = [self.base + e for e in self.extra]
         stopped = [bool(m.get("stopped_early", False)) for m in metas]
         self.pool += sum(g - int(m.get("used", g)) for g, m, s in zip(granted, metas, stopped, strict=True) if s)

@@ -74,6 +74,10 @@ class AVIConfig:
     stop_success: float = setting(0.0, "Adaptive budgets: an option ends its round once the success of its last "
                                         "`stop_window` training rollouts (and of its last estimation) is at least "
                                         "this; 0: never (the paper).", ge=0, le=1)
+    stop_scope: str = setting("option", "With `stop_success`: what it is the target of. `\"option\"`: each option's "
+                                        "own success; `\"task\"`: the plan's, so each of the L options on the last "
+                                        "plan stops only at `stop_success ** (1 / L)` (options off the plan at "
+                                        "`stop_success`).", choices=("option", "task"))
     stop_window: int = setting(100, "Training rollouts (ARS) or episodes (TD3) the stop rule looks back over.", gt=0,
                                le=MAX_ROLLOUTS)
     reallocate: bool = setting(True, "With `stop_success`: the budget options leave unused goes to options still "

@@ -44,7 +44,8 @@ def test_ars_ends_its_round_once_the_rule_holds():
 
 
 def test_unused_budget_goes_to_learning_options_on_the_plan_first():
-    avi = SimpleNamespace(stop_success=0.9, stop_window=10, reallocate=True, reallocate_order="plan")
+    avi = SimpleNamespace(stop_success=0.9, stop_window=10, reallocate=True, reallocate_order="plan",
+                          stop_scope="option")
     budgets = Budgets(avi, {"iterations": 100, "top": 5}, "iterations", 5)
     assert budgets.learner(0) == {"iterations": 100, "top": 5}
     # options 0 and 1 stopped after 20 and 50 iterations: 130 left over; 2, 3, 4 kept learning
@@ -56,14 +57,16 @@ def test_unused_budget_goes_to_learning_options_on_the_plan_first():
     assert budgets.learner(3) == {"iterations": 200, "top": 5}
     assert budgets.stop(0) == {"stop": {"success": 0.9, "window": 10, "prior": 0.95}}
     assert budgets.stop(3)["stop"]["prior"] is None  # no estimate of it: the rule alone decides
-    off = Budgets(SimpleNamespace(stop_success=0.0, stop_window=10, reallocate=True, reallocate_order="plan"),
+    off = Budgets(SimpleNamespace(stop_success=0.0, stop_window=10, reallocate=True, reallocate_order="plan",
+                                  stop_scope="option"),
                   {"iterations": 100},
                   "iterations", 2)
     assert not off.on and off.stop(0) == {}  # the paper's setting: no stop rule in any job's identity
 
 
 def test_weakest_first_gives_the_pool_to_the_plan_option_of_lowest_estimated_success():
-    avi = SimpleNamespace(stop_success=0.9, stop_window=10, reallocate=True, reallocate_order="weakest")
+    avi = SimpleNamespace(stop_success=0.9, stop_window=10, reallocate=True, reallocate_order="weakest",
+                          stop_scope="option")
     budgets = Budgets(avi, {"steps": 100}, "steps", 5)
     # 0 and 1 stopped (150 left over); the plan 0 → 3 → 2 → 4 has 3, 2, 4 still learning
     metas = [{"used": 20, "stopped_early": True}, {"used": 30, "stopped_early": True},
@@ -78,6 +81,17 @@ def test_weakest_first_gives_the_pool_to_the_plan_option_of_lowest_estimated_suc
     unknown.next_round([{"used": 10, "stopped_early": True}, {"used": 100}, {"used": 100}], plan=[0, 1, 2],
                        success=[0.95, 0.5, np.nan])
     assert unknown.extra == [0, 0, 90]  # no estimate counts as 0: the option never measured goes first
+
+
+def test_a_task_scope_stop_rule_asks_each_plan_option_for_its_share_of_the_target():
+    avi = SimpleNamespace(stop_success=0.81, stop_window=10, reallocate=True, reallocate_order="weakest",
+                          stop_scope="task")
+    budgets = Budgets(avi, {"iterations": 100}, "iterations", 4)
+    assert budgets.stop(0)["stop"]["success"] == 0.81  # round 1: no plan yet
+    budgets.next_round([{"used": 100}] * 4, plan=[0, 2], success=[0.95, 0.5, 0.85, None])
+    assert budgets.stop(0) == {"stop": {"success": 0.9, "window": 10, "prior": 0.95}}  # 0.9 * 0.9 = 0.81
+    assert budgets.stop(2)["stop"]["success"] == 0.9 and budgets.stop(1)["stop"]["success"] == 0.81
+    assert budgets.copy().stop(2) == budgets.stop(2)
 
 
 def test_adaptive_run_spends_fewer_samples_and_resumes_identically(tmp_path):

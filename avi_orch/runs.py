@@ -360,7 +360,8 @@ def sweep_tasks(base: Task, seeds: list[int], overrides: list[str], origin: str)
     """The runs of a sweep, as data: each seed (the task's top-level ``seed``) and ``--set`` override
     changes the parsed document, never the file's text. Names follow ``run``'s: seed 0 has no suffix."""
     document = apply_overrides(base.document, overrides)
-    suffix = "".join(f"-{o.split('=')[0].split('.')[-1]}{o.split('=', 1)[1]}" for o in overrides)
+    suffix = "".join(f"-{o.split('=')[0].split('.')[-1]}{o.split('=', 1)[1]}" for o in overrides
+                     if o.split("=")[0].strip() != "name")  # a new name is already in the run's name
     suffix = re.sub(r"[^A-Za-z0-9._-]+", "", suffix)  # a run name is a folder name
     out = []
     for seed in seeds:

@@ -15,7 +15,8 @@ CHUNKED = (JOBS / "four_rooms_tiny.toml").read_text().replace("rounds = 3", "rou
 
 
 def test_chunks_share_the_granted_budget():
-    budgets = Budgets(SimpleNamespace(stop_success=0.0, stop_window=10, reallocate=True, reallocate_order="plan"),
+    budgets = Budgets(SimpleNamespace(stop_success=0.0, stop_window=10, reallocate=True, reallocate_order="plan",
+                                      stop_scope="option"),
                       {"iterations": 61},
                       "iterations", 2)
     shares = [budgets.learner(0, c, 3)["iterations"] for c in (1, 2, 3)]

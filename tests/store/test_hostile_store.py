@@ -346,7 +346,7 @@ def test_19_20_careless_seeds_are_one_line_and_make_no_store(tmp_path, seeds, ex
 
 
 def test_20_an_over_long_sweep_name_and_an_unreachable_dask_make_no_store(tmp_path):
-    long_name = "a" * 120
+    long_name = "a" * 200  # over the limit by itself (a --set name= is not repeated in the run names)
     line = one_line_error(run_cli("sweep", TINY, "--set", f"name={long_name}", "--store", tmp_path / "s"))
     assert "is not a valid name" in line and not (tmp_path / "s").exists()
     (tmp_path / "empty").mkdir()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -39,15 +40,21 @@ def describe(record: dict[str, Any]) -> str:
     return text
 
 
-def progress_printer(echo: Echo, tty: bool, per_round: int | None = None) -> Callable[[str, Any, int, int], None]:
+LONG_JOB = 10.0  # seconds: without a terminal, only a job running longer than this prints its progress
+
+
+def progress_printer(echo: Echo, tty: bool, per_round: int | None = None,
+                     long_after: float = LONG_JOB) -> Callable[[str, Any, int, int], None]:
     """Live job progress of the training batches: a bar on a terminal; otherwise a line per tenth of a
-    long job and one at its end (short jobs print nothing: each round's summary line says what they
-    did). ``per_round``: count each round's train jobs against this many, not against the batch's jobs
-    (a batch also holds the round's evaluation; a pipelined run is one batch of all rounds)."""
+    job running longer than ``long_after`` seconds and one at its end (shorter jobs print nothing:
+    each round's summary line says what they did). ``per_round``: count each round's train jobs
+    against this many, not against the batch's jobs (a batch also holds the round's evaluation; a
+    pipelined run is one batch of all rounds)."""
     bars: dict[int, tqdm] = {}  # round -> its training bar
     shown: dict[str, int] = {}  # job key -> tenths of its progress already printed (non-terminal output)
     running: dict[str, str] = {}  # job key -> its latest progress, for the bar's postfix
     finished: dict[int, int] = {}  # round -> its train jobs done or found (with ``per_round``)
+    first_seen: dict[str, float] = {}  # job key -> when its first progress record came (non-terminal output)
 
     def on_event(what: str, outcome: Any, done: int, total: int) -> None:
         spec = outcome.spec
@@ -74,11 +81,13 @@ def progress_printer(echo: Echo, tty: bool, per_round: int | None = None) -> Cal
         if what == "progress":
             record = outcome.meta
             tenth = 10 * record["done"] // max(record["total"], 1)
-            if tenth > shown.get(spec.key, 0):
+            since = first_seen.setdefault(spec.key, time.monotonic())
+            if time.monotonic() - since >= long_after and tenth > shown.get(spec.key, 0):
                 shown[spec.key] = tenth
                 echo(f"  round {spec.round} train {done}/{total} {spec.edge}: {describe(record)}")
         elif spec.key in shown:  # the end of a job whose progress was shown; short jobs print nothing
             shown.pop(spec.key)
+            first_seen.pop(spec.key, None)
             echo(f"  round {spec.round} train {done}/{total} {what:6} {spec.edge}")
 
     return on_event

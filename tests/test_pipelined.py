@@ -118,7 +118,7 @@ def test_adaptive_budgets_lag_a_round_too(tmp_path):
 def test_progress_counts_each_round_by_itself():
     """A pipelined run is one batch of every round: each round's train jobs count against that round's."""
     lines: list[str] = []
-    show = progress_printer(lines.append, False, per_round=2)
+    show = progress_printer(lines.append, False, per_round=2, long_after=0.0)  # every job counts as long
     halfway = {"done": 5, "total": 10, "unit": "iterations", "success": 0.5}
     for i, r in enumerate([1, 2, 1], start=1):
         spec = SimpleNamespace(kind="train", round=r, edge=f"e{i}", key=str(i))
@@ -129,4 +129,10 @@ def test_progress_counts_each_round_by_itself():
     assert [line.split()[1] for line in ends] == ["1", "2", "1"]
     assert len(lines) == 6  # a progress line and an end line per job
     show("done", SimpleNamespace(spec=SimpleNamespace(kind="train", round=2, edge="e4", key="4"), meta={}), 4, 9)
-    assert len(lines) == 6  # a short job (no progress shown) prints nothing
+    assert len(lines) == 6  # a job with no progress shown prints nothing
+    quiet: list[str] = []
+    brief = progress_printer(quiet.append, False, per_round=2)  # jobs shorter than LONG_JOB print nothing
+    spec = SimpleNamespace(kind="train", round=1, edge="e", key="k")
+    brief("progress", SimpleNamespace(spec=spec, meta=halfway), 0, 2)
+    brief("done", SimpleNamespace(spec=spec, meta={}), 1, 2)
+    assert quiet == []

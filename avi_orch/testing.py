@@ -105,9 +105,10 @@ def check_family(family: Family | str, task: Task | str | Path, n: int = 8, seed
 
     regions = problem.regions
     starts = problem.initial_starts(regions.initial, n, np.random.default_rng(seed))
-    # a start sample is a full state or a part the edge MDP's reset completes (the ant: xy)
-    width = starts.shape[1] if isinstance(starts, np.ndarray) and starts.ndim == 2 else problem.state_dim
-    _array(f"{name}.initial_starts", starts, (n, min(max(width, 1), problem.state_dim)), "f")
+    # a start sample is a full state or a part the edge MDP's reset completes (the ant: xy), so any
+    # width from 1 to state_dim is allowed
+    width = starts.shape[1] if isinstance(starts, np.ndarray) and starts.ndim == 2 else 0
+    _array(f"{name}.initial_starts", starts, (n, width if 1 <= width <= problem.state_dim else problem.state_dim), "f")
     again = problem.initial_starts(regions.initial, n, np.random.default_rng(seed))
     if not np.array_equal(starts, again):
         _fail(f"{name}.initial_starts", "differs between two calls with the same seed", "draw only from the rng given")

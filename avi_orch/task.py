@@ -264,13 +264,13 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
         spaces = replace(spaces, option_horizon=section.horizon)
     check_memory(job_memory(task, spaces), memory_limit())
     if algorithm in BASELINE_MEMBERS and not type(family).__module__.startswith("avi_orch."):
-        # a plug-in family that lists a baseline must step the final task for it: said here, once,
-        # rather than by a worker's NotImplementedError
+        # a plug-in family that lists a baseline must give what only that baseline calls: said here,
+        # once, rather than by a worker's NotImplementedError
         missing = missing_members(family.problem(task.problem()), algorithm)
         if missing:
             members = ", ".join(f"Problem.{m}" for m in missing)
-            raise TaskError(f"algorithm: {algorithm} steps the final task through {members}, which the {kind} "
-                            "family does not implement; use algorithm = \"a-avi\"")
+            raise TaskError(f"algorithm: {algorithm} needs {members}, which the {kind} family does not implement; "
+                            "use algorithm = \"a-avi\"")
     return task
 
 

@@ -20,8 +20,15 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from avi_orch.families import FAMILIES
-from avi_orch.families.base import BASELINE_MEMBERS, Family, OptionRollouts, TaskRollouts, missing_members
+from avi_orch.families import FAMILIES, rollouts
+from avi_orch.families.base import (
+    BASELINE_MEMBERS,
+    Family,
+    OptionRollouts,
+    Problem,
+    TaskRollouts,
+    missing_members,
+)
 from avi_orch.learners import LEARNERS
 from avi_orch.learners.base import Learner, TrainJob, TrainOutput
 from avi_orch.regions import NONE
@@ -114,6 +121,15 @@ def check_family(family: Family | str, task: Task | str | Path, n: int = 8, seed
         _fail(f"{name}.initial_starts", "differs between two calls with the same seed", "draw only from the rng given")
     done.append("initial_starts")
 
+    sim = problem.sim_reset(starts, np.random.default_rng(seed))
+    _array(f"{name}.sim_position", problem.sim_position(sim), (n, 2), "f")
+    _array(f"{name}.sim_observe", problem.sim_observe(sim, 0), (n, problem.obs_dim), "f")
+    moved, crashed = problem.sim_step(sim, np.zeros((n, problem.act_dim)))
+    _array(f"{name}.sim_step (collisions)", crashed, (n,), "b")
+    if len(moved) != n:
+        _fail(f"{name}.sim_step", f"returned {len(moved)} states for {n}", "return one next state per state")
+    done.append("simulator")
+
     source, _, target = problem.options[0]
     zero = _Zero(problem.act_dim)
     ro = problem.option_rollouts(source, target, zero, starts, np.random.default_rng(seed))
@@ -133,6 +149,12 @@ def check_family(family: Family | str, task: Task | str | Path, n: int = 8, seed
     ro2 = problem.option_rollouts(source, target, zero, starts, np.random.default_rng(seed))
     if not (np.array_equal(ro.final_states, ro2.final_states) and np.array_equal(ro.steps, ro2.steps)):
         _fail(member, "differs between two calls with the same seed and starts", "draw only from the rng given")
+    if type(problem).option_rollouts is not Problem.option_rollouts:  # a fast path keeps the episode rules
+        ref = rollouts.option_rollouts(problem, source, target, zero, starts, np.random.default_rng(seed))
+        if not (np.array_equal(ro.steps, ref.steps) and np.array_equal(ro.final_region, ref.final_region)
+                and np.allclose(ro.final_states, ref.final_states)):
+            _fail(member, "ends its episodes elsewhere than the generic rollouts (avi_orch.families.rollouts)",
+                  "keep the episode rules of the generic path, or drop the override")
     done.append("option_rollouts")
 
     choice = np.full(len(regions), -1)
@@ -165,13 +187,6 @@ def check_family(family: Family | str, task: Task | str | Path, n: int = 8, seed
         if algorithm in fam.algorithms and (gone := missing_members(problem, algorithm)):
             _fail(f"{type(fam).__name__}.algorithms", f"lists {algorithm}, whose final task needs "
                   f"{', '.join(gone)}", f"implement them on {name} or drop {algorithm!r}")
-    if any(a in fam.algorithms for a in BASELINE_MEMBERS):
-        sim = problem.sim_reset(starts, np.random.default_rng(seed))
-        _array(f"{name}.sim_position", problem.sim_position(sim), (n, 2), "f")
-        _array(f"{name}.sim_observe", problem.sim_observe(sim, 0), (n, problem.obs_dim), "f")
-        _, crashed = problem.sim_step(sim, np.zeros((n, problem.act_dim)))
-        _array(f"{name}.sim_step (collisions)", crashed, (n,), "b")
-        done.append("final-task members")
     return done
 
 

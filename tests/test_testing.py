@@ -33,6 +33,14 @@ class LongEpisodes(CorridorProblem):
         return dataclasses.replace(ro, steps=ro.steps + self.option_horizon + 1)
 
 
+class NowhereEpisodes(CorridorProblem):
+    """A fast path that breaks the episode rules: every episode ends in no region."""
+
+    def option_rollouts(self, *args, **kwargs):
+        ro = super().option_rollouts(*args, **kwargs)
+        return dataclasses.replace(ro, final_region=np.full_like(ro.final_region, -1))
+
+
 class ListStartsFamily(AAVICorridor):
     def problem(self, spec):
         return ListStarts(spec)
@@ -41,6 +49,11 @@ class ListStartsFamily(AAVICorridor):
 class LongEpisodesFamily(AAVICorridor):
     def problem(self, spec):
         return LongEpisodes(spec)
+
+
+class NowhereEpisodesFamily(AAVICorridor):
+    def problem(self, spec):
+        return NowhereEpisodes(spec)
 
 
 class NumpyStateLearner(ARS):
@@ -64,7 +77,9 @@ def registered():
 
 
 def test_the_built_ins_conform():
-    assert check_family("rooms", TINY)[-1] == "final-task members"
+    assert check_family("rooms", TINY) == ["attributes", "problem_spec", "Problem", "initial_starts", "simulator",
+                                           "option_rollouts", "task_rollouts", "edge_env"]
+    assert check_family("ant", JOBS / "ant_maze_smoke.toml")[-1] == "edge_env"
     assert check_learner("ars", TINY) == ["attributes", "train", "state round trip", "determinism", "second round"]
     assert check_learner("td3", JOBS / "nine_rooms_td3_smoke.toml")[-1] == "second round"
 
@@ -79,7 +94,8 @@ def test_a_plug_in_family_conforms_and_check_runs_the_kit_by_itself(registered, 
 
 
 @pytest.mark.parametrize(("family", "message"), [
-    (CorridorFamily, "CorridorFamily.algorithms: lists hiro, whose final task needs sim_reset"),
+    (CorridorFamily, "CorridorFamily.algorithms: lists hiro, whose final task needs goal_space"),
+    (NowhereEpisodesFamily, "NowhereEpisodes.option_rollouts: ends its episodes elsewhere than the generic"),
     (ListStartsFamily, "ListStarts.initial_starts: returned a list, not a numpy array"),
     (LongEpisodesFamily, "LongEpisodes.option_rollouts.steps: ranges"),
 ])

@@ -42,9 +42,9 @@ import numpy as np
 import pandas as pd
 import torch
 
-from avi_orch.baselines.episodes import Episodes
 from avi_orch.config import Need, factor, need, setting
 from avi_orch.families.base import Actor, Problem, Spaces, TaskRollouts
+from avi_orch.families.rollouts import Episodes
 from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_arrays, load_checkpoint, save_atomically
 from avi_orch.learners.policy import MAX_WIDTH
 from avi_orch.learners.td3 import (
@@ -275,6 +275,16 @@ class Agent:
             self.hi.buffer.load({k[3:]: v for k, v in replay.items() if k.startswith("hi_")})
 
 
+def sim_step(problem: Problem, state: np.ndarray, actions: np.ndarray,
+             reject: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The family's step; ``reject`` (HIRO's rooms): a blocked move leaves the state where it was and
+    is no collision."""
+    moved, blocked = problem.sim_step(state, actions)
+    if reject:
+        return np.where(blocked[:, None], state, moved), np.zeros(len(state), dtype=bool)
+    return moved, blocked
+
+
 def episode(agent: Agent, start: np.ndarray, rng: np.random.Generator, counter: list[int],
             learn: bool) -> dict[str, float]:
     """One exploring final-task episode, every transition stored and counted (both levels updated
@@ -295,7 +305,7 @@ def episode(agent: Agent, start: np.ndarray, rng: np.random.Generator, counter: 
             goal = agent.hi.act(seg_start, explore=True)
             seg_goal, seg_states, seg_actions, seg_reward = goal.copy(), [s.copy()], [], 0.0
         a = agent.lo.act(agent.lo_input(s, goal), explore=True)
-        state, blocked = problem.sim_step(state, a[None], agent.reject)
+        state, blocked = sim_step(problem, state, a[None], agent.reject)
         s2, crashed, xy = problem.sim_observe(state, t + 1)[0], bool(blocked[0]), problem.sim_position(state)[0]
         new_region = int(regions.locate(xy[None])[0])
         entered = not crashed and new_region == regions.goal and region != regions.goal
@@ -401,7 +411,7 @@ class HIRO(Learner):
             if t % c == 0:
                 goal[live] = hi(np.concatenate([s, np.broadcast_to(centre, (len(s), 2))], axis=1) if sampled else s)
             a = np.clip(lo(low_input(s, goal[live], zero)), -problem.action_scale, problem.action_scale)
-            sim[live], blocked = problem.sim_step(sim[live], a, reject)
+            sim[live], blocked = sim_step(problem, sim[live], a, reject)
             goal[live] = s[:, :d] + goal[live] - problem.sim_observe(sim[live], t + 1)[:, :d]
             if not episodes.move(live, problem.sim_position(sim[live]), blocked):
                 break

@@ -56,11 +56,11 @@ import numpy as np
 import pandas as pd
 import torch
 
-from avi_orch.baselines.episodes import Episodes
 from avi_orch.baselines.specs import parse_routes
 from avi_orch.config import Need, factor, need, setting
 from avi_orch.families import rooms_kernels
 from avi_orch.families.base import Actor, Problem, Spaces, TaskRollouts
+from avi_orch.families.rollouts import Episodes
 from avi_orch.learners.ars import MAX_DIRECTIONS, MAX_ITERATIONS, NORMALISERS, ReferenceStats, RunningStats, ars_update
 from avi_orch.learners.base import Learner, TrainJob, TrainOutput, load_checkpoint, save_atomically
 from avi_orch.learners.policy import MAX_LAYERS, MAX_WIDTH, MLPPolicy
@@ -252,7 +252,7 @@ def product_rollouts(problem: Any, monitor: Monitor, policies: MonitorPolicies, 
     b = len(starts)
     sim = problem.sim_reset(starts, rng)
     episodes = Episodes(problem, problem.sim_position(sim))
-    s = episodes.s  # the positions, moved in place by ``episodes``: what the monitor reads
+    s = episodes.positions  # the positions, moved in place by ``episodes``: what the monitor reads
     act = len(problem.action_scale)
     q = np.zeros(b, dtype=np.int64)
     reg = np.full(b, err)

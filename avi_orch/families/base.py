@@ -2,15 +2,16 @@
 
 A *family* (rooms, ant, ...) turns the environment-specific tables of a task file into a
 ``Problem`` spec (plain JSON data, part of every job's identity), and rebuilds a ``Problem`` from
-that spec inside a worker. A ``Problem`` owns everything the stages and the learners need to run
-options in the environment:
+that spec inside a worker. A ``Problem`` is a batched simulator plus its regions:
 
 * the regions, the edges (the options) and the horizons;
-* start samplers for a region while its start distribution D holds no states;
-* ``option_rollouts``: B episodes of one option in its edge's training/estimation environment
-  (facts §3.2), all advancing together;
-* ``task_rollouts``: the hierarchical policy in the final task (facts §4.5);
-* ``edge_env``: the same per-edge environment one transition at a time, for off-policy learners.
+* ``sim_reset / sim_observe / sim_position / sim_step``: B states advanced together;
+* ``initial_starts``: a region's own start sampler, while its start distribution D holds no states.
+
+From those, ``avi_orch.families.rollouts`` derives what the stages and learners run, with the
+paper's episode rules written once: ``option_rollouts`` (B episodes of one option, facts §3.2),
+``task_rollouts`` (the hierarchical policy in the final task, §4.5) and ``edge_env`` (one edge's
+MDP one transition at a time, for off-policy learners). A family may override them as fast paths.
 
 The learners see options through ``Actor``: a batched callable from observations to actions.
 """
@@ -83,33 +84,36 @@ class TaskRollouts:
         return np.where(self.reached, gamma ** (self.steps - 1), 0.0)
 
 
-class EdgeMDP(ABC):
-    """One edge's training MDP (facts §3.2), one transition at a time (a batch of one episode).
+class EdgeMDP:
+    """One edge's training MDP (facts §3.2), one transition at a time (a batch of one episode), on
+    the problem's simulator.
 
     The episode ends on entering any region other than ``source`` (success if it is ``target``), on
     a collision (a failure), or after ``max_steps + 1`` steps. The reward is minus the xy distance
-    to the target region's centre.
+    to the target region's centre; a family with a shaping term overrides ``reward``.
     """
 
     def __init__(self, problem: Problem, source: int, target: int) -> None:
+        self.problem = problem
         self.source, self.target, self.max_steps = source, target, problem.option_horizon
         self.target_centre = problem.regions.centres[target]
 
-    @abstractmethod
     def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The simulator state of start samples (a start from D, or a region sampler's)."""
+        return self.problem.sim_reset(np.atleast_2d(starts), rng)
 
-    @abstractmethod
     def observe(self, state: np.ndarray, t: int) -> np.ndarray:
         """What the policy sees at step ``t``."""
+        return self.problem.sim_observe(state, t)
 
-    @abstractmethod
     def step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, bool]:
         """The next state and whether the move collided."""
+        moved, blocked = self.problem.sim_step(state, actions)
+        return moved, bool(blocked[0])
 
-    @abstractmethod
     def region(self, obs: np.ndarray) -> int:
         """The region an observation lies in (NONE: none)."""
+        return int(self.problem.regions.locate(self.problem.obs_position(obs[None]))[0])
 
     def distance(self, obs: np.ndarray) -> float:
         return float(np.linalg.norm(obs[:2] - self.target_centre))
@@ -154,49 +158,52 @@ class Problem(ABC):
         """Start states of a region whose D holds none (``mode``: ``avi.start_sampling``)."""
         return self.initial_starts(region, n, rng)
 
+    # The simulator: B states advanced together. Everything an episode means (when it ends, what
+    # it scores) is derived from these by ``avi_orch.families.rollouts``.
+    step_all_rows: ClassVar[bool] = False  # True: option rollouts advance every row (cheap simulators)
+
     @abstractmethod
+    def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Simulator states of B episodes from start samples (rows of D, or a region sampler's)."""
+
+    @abstractmethod
+    def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
+        """What a policy observes of the states after ``t`` steps."""
+
+    @abstractmethod
+    def sim_position(self, state: np.ndarray) -> np.ndarray:
+        """The states' (x, y): what regions and reach goals are made of."""
+
+    @abstractmethod
+    def sim_step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Next states and collisions (a family whose moves never collide returns all False)."""
+
     def option_rollouts(self, source: int, target: int, actor: Actor, starts: np.ndarray,
                         rng: np.random.Generator, keep_visited: bool = False,
                         include_final: bool = False) -> OptionRollouts:
         """B = len(starts) episodes of one option in its edge's environment, stepped together."""
+        from avi_orch.families import rollouts
 
-    @abstractmethod
+        return rollouts.option_rollouts(self, source, target, actor, starts, rng, keep_visited, include_final)
+
     def task_rollouts(self, actors: list[Actor], choice: np.ndarray, starts: np.ndarray,
                       rng: np.random.Generator, record: bool = False) -> TaskRollouts:
         """The hierarchical policy: ``choice[q]`` indexes ``actors`` for region q's option (-1: none)."""
+        from avi_orch.families import rollouts
 
-    @abstractmethod
+        return rollouts.task_rollouts(self, actors, choice, starts, rng, record)
+
     def edge_env(self, source: int, target: int, penalty: float = 0.0) -> EdgeMDP:
         """Edge source → target's training MDP, one transition at a time; ``penalty`` weighs the
         family's shaping penalty where it has one (AntPush: the block pushed the wrong way)."""
-
-    # The final task stepped B episodes at a time, for the whole-task baselines whose policies keep
-    # their own memory (SpectRL's monitor, HIRO's subgoal) and so cannot run through task_rollouts.
-    # Optional: A-AVI never calls them; a family that lists "spectrl" or "hiro" in its algorithms must
-    # give them (``BASELINE_MEMBERS``, checked when such a task is parsed).
-    def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
-        """Simulator states of B episodes from start samples."""
-        raise NotImplementedError(f"{type(self).__name__}.sim_reset")
-
-    def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
-        """What a policy observes of the states after ``t`` steps."""
-        raise NotImplementedError(f"{type(self).__name__}.sim_observe")
-
-    def sim_position(self, state: np.ndarray) -> np.ndarray:
-        """The states' (x, y): what regions and reach goals are made of."""
-        raise NotImplementedError(f"{type(self).__name__}.sim_position")
-
-    def sim_step(self, state: np.ndarray, actions: np.ndarray,
-                 reject_blocked: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Next states and collisions; ``reject_blocked``: a blocked move leaves the state where it was
-        and is no collision (HIRO's rooms)."""
-        raise NotImplementedError(f"{type(self).__name__}.sim_step")
+        return EdgeMDP(self, source, target)
 
     def obs_position(self, obs: np.ndarray) -> np.ndarray:
         """The positions (the coordinates regions are boxes over) of observations ``obs`` (n, obs_dim):
         their first two coordinates; a family whose observations do not start with them overrides it."""
         return obs[:, :2]
 
+    # Optional, HIRO's only (``BASELINE_MEMBERS``, checked when such a task is parsed).
     def goal_space(self, position_range: float) -> np.ndarray:
         """Bounds of a relative subgoal over the first ``len`` observation coordinates (HIRO), the
         position's ±``position_range`` first."""
@@ -204,10 +211,7 @@ class Problem(ABC):
 
 
 # What each whole-task baseline calls on a family's Problem beyond what A-AVI needs.
-BASELINE_MEMBERS: dict[str, tuple[str, ...]] = {
-    "spectrl": ("sim_reset", "sim_observe", "sim_position", "sim_step"),
-    "hiro": ("sim_reset", "sim_observe", "sim_position", "sim_step", "goal_space"),
-}
+BASELINE_MEMBERS: dict[str, tuple[str, ...]] = {"hiro": ("goal_space",)}
 
 
 def missing_members(problem: Problem, algorithm: str) -> list[str]:

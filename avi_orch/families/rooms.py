@@ -3,8 +3,8 @@
 Task tables: ``[env]`` (``layout``, horizons, ``gamma``), ``[regions]`` (doorways, room centres,
 full rooms, random squares or an explicit list) and ``[edges]`` (derived from the room graph,
 k-nearest or explicit); docs/TASKS.md documents every key. The state is the position; a policy
-observes it as it is. Rollouts advance every episode of the batch each step (a finished one keeps
-its state): at these batch sizes masking is cheaper than gathering the live rows.
+observes it as it is. Option rollouts advance every episode of the batch each step (a finished one
+keeps its state): at these batch sizes masking is cheaper than gathering the live rows.
 """
 
 from __future__ import annotations
@@ -19,14 +19,12 @@ from avi_orch.envs.layouts import Layout, LayoutError, builtin_layout
 from avi_orch.envs.rooms import ACTION_HIGH, RoomsGeometry
 from avi_orch.families.base import (
     Actor,
-    EdgeMDP,
     EnvSection,
     Family,
     OptionRollouts,
     Problem,
     Spaces,
     TanhMLP,
-    TaskRollouts,
 )
 from avi_orch.families.rooms_regions import (
     doorway_edges,
@@ -36,7 +34,7 @@ from avi_orch.families.rooms_regions import (
     room_edges,
     room_regions,
 )
-from avi_orch.regions import NONE, Edges, RegionError, RegionSet, nearest_edges
+from avi_orch.regions import Edges, RegionError, RegionSet, nearest_edges
 
 if TYPE_CHECKING:
     from avi_orch.task import Task
@@ -86,6 +84,7 @@ class RandomRegionsConfig:
 class RoomsProblem(Problem):
     state_dim = obs_dim = 2
     action_scale = ACTION_HIGH
+    step_all_rows = True  # a move costs less than gathering the live rows
 
     def __init__(self, spec: dict[str, Any]) -> None:
         super().__init__(spec)
@@ -102,76 +101,16 @@ class RoomsProblem(Problem):
     def option_rollouts(self, source: int, target: int, actor: Actor, starts: np.ndarray,
                         rng: np.random.Generator, keep_visited: bool = False,
                         include_final: bool = False) -> OptionRollouts:
-        """An episode ends on entering any region other than ``source``, on a collision, or after
-        ``option_horizon + 1`` moves (the reference's counter, Q6). ``include_final`` also counts the
-        final state in ``closest`` (the reference does not, Q7)."""
-        geometry, regions = self.geometry, self.regions
+        """The generic rollouts (``avi_orch.families.rollouts``), or for a tanh MLP (ARS) with
+        ``engine = "compiled"`` the same rules in one numba kernel (FIDELITY A6)."""
         mlp: TanhMLP | None = getattr(actor, "mlp", None)
         if self.engine == "compiled" and mlp is not None:
             from avi_orch.families import rooms_kernels  # numba compiles (or loads its cache) on first use
 
             return OptionRollouts(*rooms_kernels.option_rollouts(
-                geometry, regions, mlp, source, target, starts, self.option_horizon + 1, keep_visited, include_final))
-        target_centre = regions.centres[target]
-        b = len(starts)
-        s = starts.astype(float, copy=True)
-        alive = np.ones(b, dtype=bool)
-        crashed = np.zeros(b, dtype=bool)
-        steps = np.zeros(b, dtype=np.int64)
-        closest = np.full(b, -np.inf)
-        visited = []
-        for _ in range(self.option_horizon + 1):
-            np.maximum(closest, -np.linalg.norm(s - target_centre, axis=1), out=closest, where=alive)
-            if keep_visited:
-                visited.append(s[alive])
-            s2, blocked = geometry.step(s, actor(s))
-            s = np.where(alive[:, None], s2, s)
-            region = regions.locate(s)
-            steps += alive
-            crashed |= alive & blocked
-            alive &= ~blocked & ((region == source) | (region == NONE))
-            if not alive.any():
-                break
-        if include_final:
-            np.maximum(closest, -np.linalg.norm(s - target_centre, axis=1), out=closest)
-        final_region = np.where(crashed, NONE, region)  # region of the final states, from the last step
-        return OptionRollouts(s, steps, final_region, crashed, closest,
-                              np.concatenate(visited) if keep_visited else np.empty((0, s.shape[1])))
-
-    def task_rollouts(self, actors: list[Actor], choice: np.ndarray, starts: np.ndarray,
-                      rng: np.random.Generator, record: bool = False) -> TaskRollouts:
-        """Inside a region with a chosen option the agent switches to it; in between regions it keeps
-        running its current option. No per-option time limit applies here (Q21)."""
-        geometry, regions = self.geometry, self.regions
-        b = len(starts)
-        s = starts.astype(float, copy=True)
-        current = np.full(b, -1)
-        alive = np.ones(b, dtype=bool)
-        reached = np.zeros(b, dtype=bool)
-        crashed = np.zeros(b, dtype=bool)
-        steps = np.zeros(b, dtype=np.int64)
-        path = [s.copy()] if record else None
-        region = regions.locate(s)
-        for _ in range(self.horizon + 1):
-            chosen = np.where(region >= 0, choice[np.maximum(region, 0)], -1)
-            current = np.where(chosen >= 0, chosen, current)
-            moving = alive & (current >= 0)
-            actions = np.zeros_like(s)
-            if moving.any():
-                actions[moving] = self.act_each(actors, current[moving], s[moving])
-            s2, blocked = geometry.step(s, actions)
-            s = np.where(alive[:, None], s2, s)
-            new_region = regions.locate(s)
-            steps += alive
-            crashed |= alive & blocked
-            reached |= alive & ~blocked & (new_region == regions.goal) & (region != regions.goal)
-            alive &= ~blocked & ~reached
-            region = new_region
-            if path is not None:
-                path.append(s.copy())
-            if not alive.any():
-                break
-        return TaskRollouts(reached, steps, crashed, np.stack(path) if path is not None else None)
+                self.geometry, self.regions, mlp, source, target, starts, self.option_horizon + 1, keep_visited,
+                include_final))
+        return super().option_rollouts(source, target, actor, starts, rng, keep_visited, include_final)
 
     # the state is the position, which is the observation
     def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
@@ -183,39 +122,11 @@ class RoomsProblem(Problem):
     def sim_position(self, state: np.ndarray) -> np.ndarray:
         return state
 
-    def sim_step(self, state: np.ndarray, actions: np.ndarray,
-                 reject_blocked: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        s2, blocked = self.geometry.step(state, actions)
-        if reject_blocked:
-            return np.where(blocked[:, None], state, s2), np.zeros(len(state), dtype=bool)
-        return s2, blocked
+    def sim_step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.geometry.step(state, actions)
 
     def goal_space(self, position_range: float) -> np.ndarray:
         return np.full(2, position_range)
-
-    def edge_env(self, source: int, target: int, penalty: float = 0.0) -> RoomsEdgeEnv:
-        return RoomsEdgeEnv(self, source, target)
-
-
-class RoomsEdgeEnv(EdgeMDP):
-    """An edge's training MDP in the rooms: observation = position, a collision ends the episode."""
-
-    def __init__(self, problem: RoomsProblem, source: int, target: int) -> None:
-        super().__init__(problem, source, target)
-        self.problem = problem
-
-    def reset(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return np.atleast_2d(starts).astype(float, copy=True)
-
-    def observe(self, state: np.ndarray, t: int) -> np.ndarray:
-        return state
-
-    def step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, bool]:
-        s2, blocked = self.problem.geometry.step(state, actions)
-        return s2, bool(blocked[0])
-
-    def region(self, obs: np.ndarray) -> int:
-        return int(self.problem.regions.locate(obs[None])[0])
 
 
 class RoomsFamily(Family):

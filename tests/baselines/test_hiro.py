@@ -8,7 +8,7 @@ import torch
 
 from avi_orch import open_store
 from avi_orch.baselines.flat import flat_task
-from avi_orch.baselines.hiro import Agent
+from avi_orch.baselines.hiro import Agent, sim_step
 from avi_orch.families import FAMILIES
 from avi_orch.task import load_task, parse_task
 
@@ -69,7 +69,7 @@ def test_hiro_variant_rejects_a_blocked_move_and_goes_on():
     problem = FAMILIES.get("rooms").problem(flat_task(load_task(TINY)).problem())
     s = np.array([[0.5, 0.5], [2.0, 2.0]])
     left, right = [1.0, np.pi], [1.0, 0.0]  # one unit left of (0.5, 0.5) leaves the grid: blocked
-    moved, crashed = problem.sim_step(s, np.array([left, right]), reject_blocked=True)
+    moved, crashed = sim_step(problem, s, np.array([left, right]), reject=True)
     np.testing.assert_allclose(moved, [[0.5, 0.5], [3.0, 2.0]], atol=1e-12)  # the blocked state stays
     assert not crashed.any()
     _, crashed = problem.sim_step(s, np.array([left, right]))

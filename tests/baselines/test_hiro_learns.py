@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from avi_orch.baselines.flat import flat_task
-from avi_orch.baselines.hiro import Agent, episode, low_input
+from avi_orch.baselines.hiro import Agent, episode, low_input, sim_step
 from avi_orch.families import FAMILIES
 from avi_orch.task import parse_task
 
@@ -55,7 +55,7 @@ def final_distances(agent: Agent, starts: np.ndarray) -> np.ndarray:
             seen = np.concatenate([s, np.broadcast_to(agent.task_goal, s.shape)], axis=1)
             goal = agent.hi.policy(seen).astype(float)
         a = agent.lo.policy(low_input(s, goal, True))
-        s2, _ = problem.sim_step(s, a.astype(float), reject_blocked=True)
+        s2, _ = sim_step(problem, s, a.astype(float), reject=True)
         goal, s = s[:, :d] + goal - s2[:, :d], s2
     return np.linalg.norm(s - agent.task_goal, axis=1)
 

@@ -1,6 +1,8 @@
-"""A plug-in family needs only A-AVI's members; one that lists a baseline without the final-task
-members that baseline steps through is refused when its task is parsed, in one line."""
+"""A plug-in family is a batched simulator plus its regions: the episodes come from
+``avi_orch.families.rollouts``. One that lists HIRO without the subgoal space HIRO needs is refused
+when its task is parsed, in one line."""
 
+import numpy as np
 import pytest
 
 from avi_orch.families import FAMILIES
@@ -11,7 +13,7 @@ from tests.conftest import JOBS
 
 
 class CorridorProblem(Problem):
-    """Only what A-AVI calls, by delegation to the rooms' problem (no ``sim_*``, no ``goal_space``)."""
+    """Only the simulator, by delegation to the rooms' geometry (no rollouts, no ``goal_space``)."""
 
     state_dim = obs_dim = 2
 
@@ -23,14 +25,17 @@ class CorridorProblem(Problem):
     def initial_starts(self, region, n, rng):
         return self.rooms.initial_starts(region, n, rng)
 
-    def option_rollouts(self, *args, **kwargs):
-        return self.rooms.option_rollouts(*args, **kwargs)
+    def sim_reset(self, starts, rng):
+        return starts.astype(float)
 
-    def task_rollouts(self, *args, **kwargs):
-        return self.rooms.task_rollouts(*args, **kwargs)
+    def sim_observe(self, state, t):
+        return state
 
-    def edge_env(self, source, target, penalty=0.0):
-        return self.rooms.edge_env(source, target, penalty)
+    def sim_position(self, state):
+        return state
+
+    def sim_step(self, state, actions):
+        return self.rooms.geometry.step(state, actions)
 
 
 class CorridorFamily(RoomsFamily):
@@ -53,17 +58,45 @@ def task_text(preset: str) -> str:
     return (JOBS / preset).read_text().replace('kind = "rooms"', 'kind = "corridor"')
 
 
-def test_a_family_without_the_final_task_members_runs_a_avi(corridor):
+class GatheredCorridorProblem(CorridorProblem):
+    step_all_rows = False  # only the live rows are stepped (as the ant)
+
+
+def test_a_family_of_only_a_simulator_gets_the_papers_episode_rules(corridor):
     task = parse_task(task_text("four_rooms_tiny.toml"))
     problem = FAMILIES.get("corridor").problem(task.problem())
-    assert isinstance(problem, CorridorProblem)  # no abstract member left unimplemented
-    with pytest.raises(NotImplementedError, match=r"CorridorProblem\.sim_step"):
-        problem.sim_step(None, None)
+    gathered = GatheredCorridorProblem(task.problem())
+    rng = np.random.default_rng(0)
+    source, _, target = problem.options[0]
+    centre = problem.regions.centres[target]
+
+    def actor(obs, rows=None):  # towards the target, with a wobble that sends some into a wall
+        d = centre - obs
+        return np.column_stack([np.ones(len(obs)), np.arctan2(d[:, 1], d[:, 0]) + 2 * np.sin(7 * obs.sum(1))])
+
+    starts = problem.initial_starts(problem.regions.initial, 256, rng)
+    ro = problem.option_rollouts(source, target, actor, starts, rng, keep_visited=True)
+    last = problem.option_horizon + 1
+    assert 0 < ro.crashed.sum() < len(starts)  # the actor crashes some episodes, not all
+    np.testing.assert_array_equal(ro.final_region[ro.crashed], -1)  # a crash ends nowhere (Q4 fix)
+    ended = ~ro.crashed & (ro.steps < last)  # the rest ended early only by leaving the source region
+    assert ended.any() and not np.isin(ro.final_region[ended], [source, -1]).any()
+    assert ro.steps.max() <= last and len(ro.visited) == ro.steps.sum()
+    # stepping every row or only the live ones is the same episode
+    other = gathered.option_rollouts(source, target, actor, starts, rng, keep_visited=True)
+    for field in ("final_states", "steps", "final_region", "crashed", "closest", "visited"):
+        np.testing.assert_array_equal(getattr(ro, field), getattr(other, field), err_msg=field)
+    choice = np.full(len(problem.regions), -1)
+    choice[source] = 0
+    tr = problem.task_rollouts([actor], choice, starts, rng, record=True)
+    assert tr.trajectories.shape[1:] == (len(starts), 2) and not (tr.reached & tr.crashed).any()
+    with pytest.raises(NotImplementedError, match=r"CorridorProblem\.goal_space"):
+        problem.goal_space(1.0)
 
 
-def test_a_baseline_it_cannot_serve_is_refused_when_parsed(corridor):
+def test_hiro_without_its_subgoal_space_is_refused_when_parsed(corridor):
     with pytest.raises(TaskError) as info:
         parse_task(task_text("four_rooms_hiro_tiny.toml"))
     message = str(info.value)
-    assert message.startswith("algorithm: hiro steps the final task through Problem.sim_reset") and "\n" not in message
-    assert "Problem.goal_space" in message and "the corridor family does not implement" in message
+    assert message.startswith("algorithm: hiro needs Problem.goal_space") and "\n" not in message
+    assert "the corridor family does not implement" in message

@@ -91,7 +91,7 @@ def budget(stem: str, args: argparse.Namespace) -> list[str]:
 
 def sweep(stem: str, args: argparse.Namespace, out: Path) -> list[str]:
     """Run (or resume) a task's sweep; its run names."""
-    from avi_orch.cli import _seeds
+    from avi_orch.cli.running import parse_seeds
     from avi_orch.runs import sweep_tasks
     from avi_orch.task import load_task
 
@@ -100,7 +100,7 @@ def sweep(stem: str, args: argparse.Namespace, out: Path) -> list[str]:
            *[x for o in overrides for x in ("--set", o)]] + (["--workers", str(args.workers)] if args.workers else [])
     print(f"== {stem}: {' '.join(cmd[3:])}", flush=True)
     subprocess.run(cmd, check=True)
-    return [name for name, _ in sweep_tasks(load_task(path), _seeds(args.seeds), list(overrides), str(path))]
+    return [name for name, _ in sweep_tasks(load_task(path), parse_seeds(args.seeds), list(overrides), str(path))]
 
 
 def transfer(options_runs: list[str], args: argparse.Namespace) -> list[str]:

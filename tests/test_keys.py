@@ -74,7 +74,7 @@ def test_keys_ignore_comments_and_code_the_jobs_do_not_use(package_copy):
     root, _, fingerprints, edit = package_copy
     base = fingerprints()
     edit("stages/train.py", "\n# a comment, and blank lines\n\n\n")
-    for module in ("cli.py", "figures.py", "reports.py", "runs.py", "graph.py", "progress.py",
+    for module in ("cli/running.py", "figures.py", "reports.py", "runs.py", "graph.py", "progress.py",
                    "families/rooms_map.py", "tables.py"):
         edit(module, "\n_NOT_A_JOB_DEPENDENCY = 1\n")
     (root / "docs").mkdir()

@@ -1,0 +1,3 @@
+from avi_orch.cli import entry
+
+entry()

@@ -138,10 +138,11 @@ def fsck(store_path: str, rebuild: bool, yes: bool) -> None:
     """Check every payload against its size and checksum; report missing and damaged payloads, orphans,
     lost catalog rows and stale temporary files (exit 1 while problems remain)."""
     from avi_orch.store import fsck as store_fsck
+    from avi_orch.store import rebuild as store_rebuild
 
     try:
         catalog = catalog_dir()
-        report = store_fsck.rebuild(store_path, yes, catalog) if rebuild else store_fsck.check(store_path, yes,
+        report = store_rebuild.rebuild(store_path, yes, catalog) if rebuild else store_fsck.check(store_path, yes,
                                                                                               catalog)
     except StoreError as exc:
         fail(str(exc), exit_code(exc))

@@ -18,6 +18,7 @@ import torch
 from avi_orch import open_store
 from avi_orch.store import ChecksumError, Store, StoreError, write_payload
 from avi_orch.store import fsck as store_fsck
+from avi_orch.store import rebuild as store_rebuild
 from avi_orch.store.objects import LEASE, process_space
 
 from ..test_hostile_input import one_line_error, slow_task
@@ -112,7 +113,7 @@ def test_lookup_by_key_and_tables_on_s3_and_from_a_rebuilt_catalog(bucket, tmp_p
     # another machine: its catalog folder is empty, so it is pointed at the rebuild, which restores it all
     with pytest.raises(StoreError, match="--rebuild"):
         open_store(url, catalog=tmp_path / "two")
-    report = store_fsck.rebuild(url, catalog=tmp_path / "two")
+    report = store_rebuild.rebuild(url, catalog=tmp_path / "two")
     assert "rebuilt the catalog: 1 runs, 1 artifacts, 1 refs" in report.text()
     second = open_store(url, catalog=tmp_path / "two")
     assert second.ref(ref.key) == ref

@@ -20,6 +20,7 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, pr
 from avi_orch.cli import main
 from avi_orch.store import Store, StoreError, write_payload
 from avi_orch.store import fsck as store_fsck
+from avi_orch.store import rebuild as store_rebuild
 from avi_orch.store.payloads import object_path
 
 RUNS = ("a", "b")
@@ -123,7 +124,7 @@ class StoreMachine(RuleBasedStateMachine):
     @rule()
     def rebuild(self) -> None:
         try:
-            store_fsck.rebuild(self.root, remove_orphans=True)
+            store_rebuild.rebuild(self.root, remove_orphans=True)
         except StoreError as exc:
             assert self.renamed and "holds the manifest" in str(exc)
 

@@ -30,7 +30,7 @@ from avi_orch.regions import reachable
 from avi_orch.scheduler import JobFailed, Scheduler
 from avi_orch.stages import STAGES
 from avi_orch.store import DiskFull, Store, StoreError, is_disk_full
-from avi_orch.store.catalog import catalog_json
+from avi_orch.store.health import catalog_json
 from avi_orch.store.locks import file_lock, store_lock
 from avi_orch.store.payloads import NO_SPACE
 from avi_orch.task import WHOLE_TASK, Task, TaskError, apply_overrides, parse_task, task_from_dict

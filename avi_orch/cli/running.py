@@ -33,7 +33,7 @@ from avi_orch.runs import (
     sweep_tasks,
 )
 from avi_orch.store import StoreError
-from avi_orch.store.catalog import catalog_json
+from avi_orch.store.health import catalog_json
 from avi_orch.store.layout import MARKER, contents, unmake
 from avi_orch.store.objects import is_remote, local_path
 from avi_orch.tables import open_store

@@ -37,16 +37,8 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from avi_orch.store.catalog import (
-    ARTIFACT_COLUMNS,
-    JSON_COLUMNS,
-    PRUNED,
-    REF_COLUMNS,
-    catalog_identity,
-    misnamed_hint,
-    misnamed_runs,
-    stale_tmp,
-)
+from avi_orch.store.catalog import ARTIFACT_COLUMNS, JSON_COLUMNS, PRUNED, REF_COLUMNS
+from avi_orch.store.health import catalog_identity, misnamed_hint, misnamed_runs, stale_tmp
 from avi_orch.store.layout import MARKER, is_store, refuse_links
 from avi_orch.store.locks import store_lock
 from avi_orch.store.objects import LEASE, Objects, default_catalog, lease_for, local_path, open_objects
@@ -266,7 +258,7 @@ def check(root: str | Path, fix: bool = False, catalog: str | Path | None = None
 
 
 def _check(at: Where, fix: bool) -> Report:
-    from avi_orch.store.catalog import manifested_runs
+    from avi_orch.store.health import manifested_runs
 
     root = at.location
     report = Report(root)

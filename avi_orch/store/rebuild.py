@@ -10,19 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from avi_orch.store.catalog import (
-    _SCHEMA,
-    ARTIFACT_COLUMNS,
-    JSON_COLUMNS,
-    PRUNED,
-    REF_COLUMNS,
-    RUN_COLUMNS,
-    catalog_error,
-    misnamed_hint,
-    misnamed_runs,
-    os_error,
-    stale_tmp,
-)
+from avi_orch.store.catalog import _SCHEMA, ARTIFACT_COLUMNS, JSON_COLUMNS, PRUNED, REF_COLUMNS, RUN_COLUMNS
 from avi_orch.store.fsck import (
     Report,
     Where,
@@ -40,6 +28,7 @@ from avi_orch.store.fsck import (
     verify,
     where,
 )
+from avi_orch.store.health import catalog_error, misnamed_hint, misnamed_runs, os_error, stale_tmp
 from avi_orch.store.payloads import (
     StoreError,
     manifest_path,

@@ -9,7 +9,7 @@ import pytest
 
 from avi_orch import Store
 from avi_orch.store import PRUNED, DiskFull, StoreError, write_payload
-from avi_orch.store.catalog import catalog_error
+from avi_orch.store.health import catalog_error
 from avi_orch.store.payloads import manifest_path
 
 KEY_A, KEY_B = "a" * 32, "b" * 32

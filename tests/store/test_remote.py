@@ -248,7 +248,7 @@ def test_a_coordinator_that_lost_its_lease_stops_committing(bucket, tmp_path, s3
 
 
 def test_a_shared_mount_is_told_from_a_local_disk_by_its_filesystem_type():
-    from avi_orch.store.catalog import NETWORK_FILESYSTEMS, filesystem_type
+    from avi_orch.store.health import NETWORK_FILESYSTEMS, filesystem_type
 
     mountinfo = ("22 1 8:1 / / rw,relatime - ext4 /dev/sda1 rw\n"
                  "40 22 0:45 / /mnt/shared rw,relatime - nfs4 10.0.0.5:/export rw,vers=4.2\n"

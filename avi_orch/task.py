@@ -39,7 +39,7 @@ from avi_orch.config import (
     shown,
 )
 from avi_orch.families import FAMILIES
-from avi_orch.families.base import BASELINE_MEMBERS, Spaces, missing_members
+from avi_orch.families.base import Spaces, missing_members
 from avi_orch.learners import LEARNERS
 from avi_orch.regions import Edges, RegionSet, reachable
 
@@ -263,10 +263,15 @@ def task_from_dict(raw: dict[str, Any], origin: str = "<task>", text: str | None
     if algorithm == "flat":  # its one option runs the whole final task (baselines.flat)
         spaces = replace(spaces, option_horizon=section.horizon)
     check_memory(job_memory(task, spaces), memory_limit())
-    if algorithm in BASELINE_MEMBERS and not type(family).__module__.startswith("avi_orch."):
-        # a plug-in family that lists a baseline must give what only that baseline calls: said here,
-        # once, rather than by a worker's NotImplementedError
-        missing = missing_members(family.problem(task.problem()), algorithm)
+    if not type(family).__module__.startswith("avi_orch."):
+        # a plug-in family's Problem is built here once, so that a missing member is one line now
+        # rather than a worker's traceback in the first job
+        try:
+            problem = family.problem(task.problem())
+        except TypeError as exc:
+            raise TaskError(f"env.kind: the {kind} family cannot make its Problem ({exc}); implement them "
+                            "(docs/ARCHITECTURE.md, \"Adding a family\")") from None
+        missing = missing_members(problem, algorithm)
         if missing:
             members = ", ".join(f"Problem.{m}" for m in missing)
             raise TaskError(f"algorithm: {algorithm} needs {members}, which the {kind} family does not implement; "

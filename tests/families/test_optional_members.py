@@ -58,6 +58,30 @@ def task_text(preset: str) -> str:
     return (JOBS / preset).read_text().replace('kind = "rooms"', 'kind = "corridor"')
 
 
+class NoStepProblem(Problem):
+    """The rollouts of an older plug-in, without the simulator the episodes are now derived from."""
+
+    state_dim = obs_dim = 2
+    action_scale = RoomsProblem.action_scale
+
+    def initial_starts(self, region, n, rng):
+        return self.regions.sample_centre(region, n, rng)
+
+    def sim_reset(self, starts, rng):
+        return starts.astype(float)
+
+    def sim_observe(self, state, t):
+        return state
+
+    def sim_position(self, state):
+        return state
+
+
+class NoStepFamily(CorridorFamily):
+    def problem(self, spec):
+        return NoStepProblem(spec)
+
+
 class GatheredCorridorProblem(CorridorProblem):
     step_all_rows = False  # only the live rows are stepped (as the ant)
 
@@ -100,3 +124,16 @@ def test_hiro_without_its_subgoal_space_is_refused_when_parsed(corridor):
     message = str(info.value)
     assert message.startswith("algorithm: hiro needs Problem.goal_space") and "\n" not in message
     assert "the corridor family does not implement" in message
+
+
+def test_a_family_without_its_simulator_is_refused_when_parsed():
+    FAMILIES.register("nostep", f"{__name__}:NoStepFamily")
+    try:
+        with pytest.raises(TaskError) as info:
+            parse_task(task_text("four_rooms_tiny.toml").replace('kind = "corridor"', 'kind = "nostep"'))
+    finally:
+        FAMILIES._registered.pop("nostep", None)
+        FAMILIES._instances.pop("nostep", None)
+    message = str(info.value)
+    assert message.startswith("env.kind: the nostep family cannot make its Problem") and "\n" not in message
+    assert "sim_step" in message

@@ -18,6 +18,7 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -120,6 +121,9 @@ def run_task(args: argparse.Namespace, task: str, label: str, store_path: str) -
           f"{ev.discounted_return.iloc[-1]:.3f}, {int(ev.samples.iloc[-1]):,} samples")
     print(f"[{label}] total wall: {ev.wall_seconds.iloc[-1]:.1f} s in the run, {total:.1f} s for the whole command")
     workers = args.workers or os.cpu_count() or 1
+    if not len(jobs) or jobs.seconds.sum() == 0:
+        print(f"[{label}] jobs: every one was found done in {store_path} (give a new --store to time them)")
+        return
     busy = jobs.end.max() - jobs.start.min()
     per_worker = jobs.seconds.sum() / workers
     print(f"[{label}] jobs: {len(jobs)}, {jobs.seconds.sum():.1f} s in all = {per_worker:.1f} s per worker; "
@@ -148,12 +152,14 @@ def main() -> None:
     engines = [e.strip() for e in args.engines.split(",") if e.strip()]
     graphs = {"barrier": [False], "pipelined": [True], "both": [False, True]}[args.graph]
     if not args.skip_run:
-        for engine in engines:
-            for pipelined in graphs:
-                task = task_with_engine(args.task, engine, Path(args.store) / "tasks", args.rounds, pipelined)
-                # its own store: round 1 is the same jobs either way, and must not be found done
-                store = f"{args.store}-pipelined" if pipelined else args.store
-                run_task(args, task, engine + ("-pipelined" if pipelined else ""), store)
+        # the task copies live outside the store: a store folder holds only what the store wrote
+        with tempfile.TemporaryDirectory(prefix="rooms-bench-") as tasks:
+            for engine in engines:
+                for pipelined in graphs:
+                    task = task_with_engine(args.task, engine, Path(tasks), args.rounds, pipelined)
+                    # its own store: round 1 is the same jobs either way, and must not be found done
+                    store = f"{args.store}-pipelined" if pipelined else args.store
+                    run_task(args, task, engine + ("-pipelined" if pipelined else ""), store)
     if args.skip_throughput:
         return
     for b in (1, 60, 4096):

@@ -210,6 +210,22 @@ class Problem(ABC):
         raise NotImplementedError(f"{type(self).__name__}.goal_space")
 
 
+class PositionState:
+    """A mixin for a ``Problem`` whose state is the (x, y) position and is what a policy observes
+    (the rooms): every simulator member but ``sim_step``. List it before ``Problem``."""
+
+    state_dim = obs_dim = 2
+
+    def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        return starts.astype(float)
+
+    def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
+        return state
+
+    def sim_position(self, state: np.ndarray) -> np.ndarray:
+        return state
+
+
 # What each whole-task baseline calls on a family's Problem beyond what A-AVI needs.
 BASELINE_MEMBERS: dict[str, tuple[str, ...]] = {"hiro": ("goal_space",)}
 

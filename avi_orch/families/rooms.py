@@ -22,6 +22,7 @@ from avi_orch.families.base import (
     EnvSection,
     Family,
     OptionRollouts,
+    PositionState,
     Problem,
     Spaces,
     TanhMLP,
@@ -81,8 +82,7 @@ class RandomRegionsConfig:
     free_space: bool = setting(True, "Redraw a square unless it lies entirely in free space.")
 
 
-class RoomsProblem(Problem):
-    state_dim = obs_dim = 2
+class RoomsProblem(PositionState, Problem):
     action_scale = ACTION_HIGH
     step_all_rows = True  # a move costs less than gathering the live rows
 
@@ -111,16 +111,6 @@ class RoomsProblem(Problem):
                 self.geometry, self.regions, mlp, source, target, starts, self.option_horizon + 1, keep_visited,
                 include_final))
         return super().option_rollouts(source, target, actor, starts, rng, keep_visited, include_final)
-
-    # the state is the position, which is the observation
-    def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
-        return starts.astype(float)
-
-    def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
-        return state
-
-    def sim_position(self, state: np.ndarray) -> np.ndarray:
-        return state
 
     def sim_step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.geometry.step(state, actions)

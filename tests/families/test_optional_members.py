@@ -6,16 +6,14 @@ import numpy as np
 import pytest
 
 from avi_orch.families import FAMILIES
-from avi_orch.families.base import Problem
+from avi_orch.families.base import PositionState, Problem
 from avi_orch.families.rooms import RoomsFamily, RoomsProblem
 from avi_orch.task import TaskError, parse_task
 from tests.conftest import JOBS
 
 
-class CorridorProblem(Problem):
+class CorridorProblem(PositionState, Problem):
     """Only the simulator, by delegation to the rooms' geometry (no rollouts, no ``goal_space``)."""
-
-    state_dim = obs_dim = 2
 
     def __init__(self, spec):
         super().__init__(spec)
@@ -24,15 +22,6 @@ class CorridorProblem(Problem):
 
     def initial_starts(self, region, n, rng):
         return self.rooms.initial_starts(region, n, rng)
-
-    def sim_reset(self, starts, rng):
-        return starts.astype(float)
-
-    def sim_observe(self, state, t):
-        return state
-
-    def sim_position(self, state):
-        return state
 
     def sim_step(self, state, actions):
         return self.rooms.geometry.step(state, actions)
@@ -58,23 +47,13 @@ def task_text(preset: str) -> str:
     return (JOBS / preset).read_text().replace('kind = "rooms"', 'kind = "corridor"')
 
 
-class NoStepProblem(Problem):
-    """The rollouts of an older plug-in, without the simulator the episodes are now derived from."""
+class NoStepProblem(PositionState, Problem):
+    """A simulator without its step."""
 
-    state_dim = obs_dim = 2
     action_scale = RoomsProblem.action_scale
 
     def initial_starts(self, region, n, rng):
         return self.regions.sample_centre(region, n, rng)
-
-    def sim_reset(self, starts, rng):
-        return starts.astype(float)
-
-    def sim_observe(self, state, t):
-        return state
-
-    def sim_position(self, state):
-        return state
 
 
 class NoStepFamily(CorridorFamily):

@@ -5,7 +5,8 @@ and a move that leaves the corridor collides. ``gates`` regions (squares of side
 evenly along it, the first the initial region, the last the goal; the options join neighbours.
 
 This is the whole plug-in contract of a family: its task tables, its regions and graph, and a
-batched simulator (``sim_reset / sim_observe / sim_position / sim_step``). The options' rollouts,
+batched simulator (``sim_reset / sim_observe / sim_position / sim_step``; ``PositionState`` gives
+the first three when the state is the position). The options' rollouts,
 the final-task rollouts and the edge MDP come from ``avi_orch.families.rollouts``.
 """
 
@@ -17,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from avi_orch.config import ConfigError, build, check_keys, setting
-from avi_orch.families.base import EnvSection, Family, Problem, Spaces
+from avi_orch.families.base import EnvSection, Family, PositionState, Problem, Spaces
 from avi_orch.regions import Region, RegionSet
 
 if TYPE_CHECKING:
@@ -35,8 +36,7 @@ class CorridorConfig:
     gamma: float = setting(0.99, "The ADP's discount.", gt=0, lt=1)
 
 
-class CorridorProblem(Problem):
-    state_dim = obs_dim = 2
+class CorridorProblem(PositionState, Problem):  # the state is the position, and what a policy sees
     action_scale = np.ones(2)
     step_all_rows = True  # a move is cheaper than gathering the live rows
 
@@ -46,15 +46,6 @@ class CorridorProblem(Problem):
 
     def initial_starts(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:
         return self.regions.sample_centre(region, n, rng)
-
-    def sim_reset(self, starts: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
-        return starts.astype(float)
-
-    def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
-        return state
-
-    def sim_position(self, state: np.ndarray) -> np.ndarray:
-        return state
 
     def sim_step(self, state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         moved = state + np.clip(actions, -1.0, 1.0)

@@ -134,6 +134,8 @@ def check_keys(table: Any, where: str, allowed: set[str] | list[str]) -> dict[st
     unknown = sorted(set(table) - set(allowed), key=str)
     if unknown:
         key = unknown[0] if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", unknown[0]) else repr(unknown[0])[:66]
+        if not allowed:
+            raise ConfigError(f"{where}{key}: unknown key; this table takes no keys, so remove it")
         raise ConfigError(f"{where}{key}: unknown key; allowed keys here are {', '.join(sorted(allowed))}")
     return table
 

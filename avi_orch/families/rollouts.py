@@ -18,14 +18,10 @@ option rollouts); tests check such a path against this one.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from avi_orch.families.base import Actor, OptionRollouts, Problem, TaskRollouts  # base imports this module lazily
 from avi_orch.regions import NONE
-
-if TYPE_CHECKING:
-    from avi_orch.families.base import Actor, OptionRollouts, Problem, TaskRollouts
 
 
 class Episodes:
@@ -56,8 +52,6 @@ class Episodes:
         return bool(self.alive.any())
 
     def rollouts(self, trajectories: np.ndarray | None = None) -> TaskRollouts:
-        from avi_orch.families.base import TaskRollouts
-
         return TaskRollouts(self.reached, self.steps, self.crashed, trajectories)
 
 
@@ -68,8 +62,6 @@ def option_rollouts(problem: Problem, source: int, target: int, actor: Actor, st
     ``closest`` (the reference does not, Q7). With ``problem.step_all_rows`` every row is advanced and
     shown to the actor each step, a finished one keeping its state (cheap simulators: masking costs
     less than gathering); otherwise only the live rows are."""
-    from avi_orch.families.base import OptionRollouts
-
     regions, centre = problem.regions, problem.regions.centres[target]
     state = problem.sim_reset(starts, rng)
     b = len(state)

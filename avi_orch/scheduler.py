@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from avi_orch.dask_executor import DaskExecutor, check_dask, connect_dask
 from avi_orch.executors import (
@@ -69,6 +69,19 @@ class Outcome:
 
 
 Follow = Callable[[Outcome], "JobSpec | Sequence[JobSpec] | None"]  # the jobs an outcome makes ready
+
+
+class JobGraph(Protocol):
+    """Jobs declared as a graph: each job names its input jobs (its inputs are their outputs' keys),
+    and is made once they are in."""
+
+    def start(self) -> list[JobSpec]:
+        """The jobs that need no job of the graph."""
+        ...
+
+    def done(self, outcome: Outcome) -> list[JobSpec]:
+        """The jobs whose inputs this outcome completes (a cached one's too)."""
+        ...
 
 
 class Scheduler:
@@ -174,6 +187,10 @@ class Scheduler:
         except OSError:  # a full disk: the file only shows what runs, so drop it rather than leave half of it
             tmp.unlink(missing_ok=True)
             raise
+
+    def run_graph(self, graph: JobGraph) -> list[Outcome]:
+        """Run a job graph: its first jobs, then each job as soon as the outcomes it needs are in."""
+        return self.run_batch(graph.start(), graph.done)
 
     def run_batch(self, specs: Sequence[JobSpec], follow: Follow | None = None) -> list[Outcome]:
         """Run independent jobs; returns their outcomes in input order (cached ones included).

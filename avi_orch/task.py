@@ -58,7 +58,7 @@ MAX_BOUND_SAMPLES = 10_000
 
 @dataclass(frozen=True)
 class AVIConfig:
-    # le: the coordinator keeps per-round structures (pipelined: for every round at once)
+    # le: the coordinator keeps per-round structures for every round (graph.Rounds)
     rounds: int = setting(30, "A-AVI rounds.", gt=0, le=MAX_ROUNDS)
     alternation: bool = setting(True, "Walk the plan to re-estimate the start distributions D (false: the "
                                       "ablation, §4.7).")
@@ -284,8 +284,8 @@ def memory_limit() -> int:
     return machine_memory()
 
 
-# The coordinator's bookkeeping in a pipelined run, made for every round at once (graph.AAVI._run_pipelined):
-# per train job, its key in ``chunk_of``; per option and round, its slot in ``trained`` and its merged meta.
+# The coordinator's bookkeeping (graph.Rounds: one job graph of every round): per train job, its key in
+# ``chunk_of`` and its outcome in the scheduler; per option and round, its slot in ``trained`` and its merged meta.
 BYTES_PER_TRAIN_JOB = 250
 BYTES_PER_OPTION_ROUND = 700
 
@@ -319,10 +319,9 @@ def job_memory(task: Task, spaces: Spaces) -> dict[str, list[Need]]:
         jobs["a train job"].append(d)  # it samples its start states from D
         jobs["an estimate job"].append(d)
         jobs["a collect job"] = [need(avi.collect_rollouts * episode, factor(avi, "collect_rollouts", "avi.")), d]
-    if avi.pipelined:  # every round's lists and dicts exist from the start
-        per_round = options * (avi.train_chunks * BYTES_PER_TRAIN_JOB + BYTES_PER_OPTION_ROUND)
-        jobs["the run's coordinator"] = [need(avi.rounds * per_round, factor(avi, "rounds", "avi."),
-                                              factor(avi, "train_chunks", "avi."))]
+    per_round = options * (avi.train_chunks * BYTES_PER_TRAIN_JOB + BYTES_PER_OPTION_ROUND)  # kept to the end
+    jobs["the run's coordinator"] = [need(avi.rounds * per_round, factor(avi, "rounds", "avi."),
+                                          factor(avi, "train_chunks", "avi."))]
     return jobs
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 
 from avi_orch import open_store
-from avi_orch.graph import Budgets
+from avi_orch.budgets import Budgets
 from avi_orch.learners.ars import ARSConfig, train_ars
 from avi_orch.learners.base import StopRule
 from avi_orch.learners.policy import MLPPolicy

@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from avi_orch import open_store
-from avi_orch.graph import Budgets
+from avi_orch.budgets import Budgets
 
 from .conftest import JOBS
 from .test_resume import assert_equal_tables, killed_and_resumed, run_cli

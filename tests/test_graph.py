@@ -33,6 +33,10 @@ def test_tiny_run_through_the_process_pool(tmp_path, tiny_task_text):
     assert set(jobs["kind"]) == {"train", "estimate", "plan", "collect", "evaluate"}
     assert (jobs["status"] == "done").all() and len(jobs) == 3 * (3 + 4)
     assert len(set(jobs.loc[jobs.kind == "train", "worker_pid"])) >= 1
+    # the barrier (lag 1): a round trains only once the round before it is collected
+    for i in (2, 3):
+        collected = jobs.loc[(jobs.kind == "collect") & (jobs["round"] == i - 1), "end"].max()
+        assert jobs.loc[(jobs.kind == "train") & (jobs["round"] == i), "start"].min() >= collected
     # sample accounting (facts §7.1): the evaluation's count is training + estimation + collection
     per_round = jobs[jobs.kind.isin(["train", "estimate", "collect"])].groupby("round")["samples"].sum().cumsum()
     assert ev["samples"].tolist() == per_round.tolist()

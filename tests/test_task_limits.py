@@ -174,6 +174,8 @@ def test_chunks_up_to_the_budget_are_accepted_and_whole_task_baselines_ignore_th
     ("four_rooms_tiny.toml", ["avi.collect_rollouts=1000000", "avi.rounds=10000"], "avi.collect_rollouts", TRAIN),
     ("nine_rooms_random.toml", ["avi.rounds=10000", "avi.pipelined=true", "avi.train_chunks=200"], "avi.rounds",
      "the run's coordinator"),
+    ("nine_rooms_random.toml", ["avi.rounds=10000", "avi.train_chunks=200"], "avi.rounds",
+     "the run's coordinator"),  # the barrier rounds are one job graph too
     ("four_rooms_tiny.toml", ["avi.rounds=10000", "avi.pipelined=true", "avi.train_chunks=60"], None, None),
 ])
 def test_a_task_whose_job_would_not_fit_in_memory_is_refused(tmp_path, machine, preset, overrides, field, kind):

@@ -21,7 +21,7 @@ import pandas as pd
 
 from avi_orch.graph import AAVI, Echo, option_name
 from avi_orch.regions import RegionSet
-from avi_orch.scheduler import Scheduler
+from avi_orch.scheduler import Outcome, Scheduler
 from avi_orch.stages import JobSpec
 from avi_orch.store import Store
 from avi_orch.tables import table
@@ -44,26 +44,37 @@ class Flat(AAVI):
         super().__init__(flat_task(task), store, scheduler, echo)
 
     def run(self, policies: list[str] | None = None, distribution: str | None = None) -> pd.DataFrame:
-        """All rounds; round i's evaluation runs beside round i+1's train job (as in ``AAVI.run``)."""
-        rounds, learner = self.task.avi.rounds, self.task.learner_config()
-        current = policies[0] if policies else None
-        samples, evaluation = 0, None
-        edge = option_name(self.names, 0, 1)
-        for i in range(1, rounds + 1):
-            train = self._spec("train", {"source": 0, "target": 1, "learner": learner, "round": i,
-                                         "start_sampling": self.task.avi.start_sampling},
-                               self._train_inputs(current, None), edge, i)
-            samples += self._samples(self.scheduler.run_batch(([evaluation] if evaluation else []) + [train]))
-            if evaluation is not None:
-                self._report(evaluation, rounds)
-            current = train.key
-            evaluation = self._evaluation(self._plan(i), [train.key], samples, i)
-        if evaluation is not None:
-            self.scheduler.run_batch([evaluation])
-            self._report(evaluation, rounds)
+        """All rounds; round i's evaluation runs beside round i+1's train job (as in A-AVI's rounds)."""
+        self.scheduler.run_graph(FlatRounds(self, policies[0] if policies else None))
         return table(self.store, "evaluations", run=self.scheduler.run)
 
-    def _plan(self, i: int) -> JobSpec:
-        plan = self._spec("plan", {"method": "flat", "round": i}, {}, "", i)
-        self.scheduler.run_batch([plan])
-        return plan
+
+class FlatRounds:
+    """The job graph of a whole-task learner: round i's train job continues round i-1's; its plan
+    selects the one option; its evaluation needs the plan, and round i+1's training starts beside it."""
+
+    def __init__(self, graph: Flat, previous: str | None) -> None:
+        self.graph, self.previous, self.rounds = graph, previous, graph.task.avi.rounds
+        self.trained: dict[int, str] = {}
+        self.samples = 0  # training's, up to the last round trained (only training counts)
+
+    def start(self) -> list[JobSpec]:
+        return [self._train(1, self.previous)]
+
+    def done(self, outcome: Outcome) -> list[JobSpec]:
+        spec, i = outcome.spec, outcome.spec.round
+        if spec.kind == "train":
+            self.samples += int(outcome.meta["samples"])
+            self.trained[i] = spec.key
+            return [self.graph.spec("plan", {"method": "flat", "round": i}, {}, "", i)]
+        if spec.kind == "plan":
+            evaluation = self.graph.evaluation(spec, [self.trained[i]], self.samples, i)
+            return [evaluation] + ([self._train(i + 1, self.trained[i])] if i < self.rounds else [])
+        self.graph.report(spec, self.rounds)
+        return []
+
+    def _train(self, i: int, previous: str | None) -> JobSpec:
+        task = self.graph.task
+        return self.graph.spec("train", {"source": 0, "target": 1, "learner": task.learner_config(), "round": i,
+                                         "start_sampling": task.avi.start_sampling},
+                               self.graph.train_inputs(previous, None), option_name(self.graph.names, 0, 1), i)

@@ -1,12 +1,80 @@
 import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 
 ROOT = Path(__file__).resolve().parents[1]
 JOBS = ROOT / "jobs"
+TINY = JOBS / "four_rooms_tiny.toml"
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: one worker per core, at most 4 (each imports torch and MuJoCo, and many tests start
+    their own pool of two)."""
+    return max(1, min(4, len(os.sched_getaffinity(0))))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The files with fault tests first: they are the long ones, and the workers take files in this
+    order (``--dist loadfile``), so the short files fill in behind them rather than trail at the end."""
+    faulty = {item.path for item in items if item.get_closest_marker("fault")}
+    items.sort(key=lambda item: item.path not in faulty)
+
+
+def cli(*args) -> list[str]:
+    return [sys.executable, "-m", "avi_orch.cli", *map(str, args)]
+
+
+def run_cli(*args, timeout: float = 300, **kw) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout, **kw)
+
+
+def made_once(factory: pytest.TempPathFactory, name: str, make: Callable[[Path], None]) -> Path:
+    """A folder made by ``make`` once per test session, however many xdist workers ask for it: the
+    first makes it under a lock in the session's shared temporary folder, the others wait and reuse
+    it. Tests read it, or copy it before they change anything."""
+    base = factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the workers' folders share this parent
+    folder = base / name
+    with FileLock(f"{folder}.lock"):
+        if not (folder / ".made").is_file():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            make(folder)
+            (folder / ".made").touch()
+    return folder
+
+
+def _run_tiny(folder: Path, rounds: int, run: str) -> None:
+    task = folder / "tiny.toml"
+    text = TINY.read_text()
+    assert "rounds = 3\n" in text
+    task.write_text(text.replace("rounds = 3\n", f"rounds = {rounds}\n", 1))
+    out = run_cli("run", task, "--store", folder / "s", "--name", run, "--workers", "2")
+    assert out.returncode == 0, out.stderr
+
+
+@pytest.fixture(scope="session")
+def tiny_reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The store of one uninterrupted run of the tiny task (3 rounds, run ``ref``, a pool of two): what the
+    fault tests (kill -9, Dask, S3) compare their tables with. Read only."""
+    return made_once(tmp_path_factory, "tiny-reference", lambda f: _run_tiny(f, 3, "ref")) / "s"
+
+
+@pytest.fixture(scope="session")
+def tiny_finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A finished two-round run of the tiny task (run ``r``, a pool of two): its store and its task file.
+    Read only: copy the store before changing it."""
+    folder = made_once(tmp_path_factory, "tiny-finished", lambda f: _run_tiny(f, 2, "r"))
+    return folder / "s", folder / "tiny.toml"
 
 
 @pytest.fixture

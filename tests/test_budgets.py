@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from avi_orch import open_store
 from avi_orch.budgets import Budgets
@@ -94,6 +95,7 @@ def test_a_task_scope_stop_rule_asks_each_plan_option_for_its_share_of_the_targe
     assert budgets.copy().stop(2) == budgets.stop(2)
 
 
+@pytest.mark.fault
 def test_adaptive_run_spends_fewer_samples_and_resumes_identically(tmp_path):
     task = tmp_path / "adaptive.toml"
     task.write_text(ADAPTIVE)

@@ -4,6 +4,7 @@ import json
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from avi_orch import open_store
 from avi_orch.budgets import Budgets
@@ -24,6 +25,7 @@ def test_chunks_share_the_granted_budget():
     assert budgets.learner(0) == {"iterations": 61}  # one chunk: the task's config itself (its identity too)
 
 
+@pytest.mark.fault
 def test_chunked_run_chains_each_edge_and_resumes_identically(tmp_path):
     task = tmp_path / "chunked.toml"
     task.write_text(CHUNKED)

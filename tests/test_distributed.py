@@ -21,6 +21,8 @@ from .conftest import free_port
 from .test_hostile_input import one_line_error
 from .test_resume import COLS, TINY, assert_same_tables, cli, job_files, reference, run_cli, tables, wait_for
 
+pytestmark = pytest.mark.fault  # the whole module (see pyproject's markers)
+
 distributed = pytest.importorskip("distributed")
 DASK = Path(sys.executable).with_name("dask")
 __all__ = ["reference"]  # the module fixture of test_resume: the tiny task's tables on the local pool

@@ -2,6 +2,7 @@
 nothing written outside the store, and no race between gc and a running run."""
 
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -56,13 +57,11 @@ def test_bad_options_are_refused_before_anything_is_written(tmp_path, option, va
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory):
+def finished(tmp_path_factory, tiny_finished):
+    """A copy of the session's finished two-round tiny run (run ``r``) under ROOT/s, and its task file."""
     root = tmp_path_factory.mktemp("finished")
-    task = root / "tiny.toml"
-    task.write_text(TINY.read_text().replace("rounds = 3", "rounds = 2"))
-    out = run_cli("run", task, "--store", root / "s", "--name", "r")
-    assert out.returncode == 0, out.stderr
-    return root, task
+    shutil.copytree(tiny_finished[0], root / "s", symlinks=True)
+    return root, tiny_finished[1]
 
 
 def test_rerunning_a_finished_run_changes_no_table(finished):
@@ -75,8 +74,6 @@ def test_rerunning_a_finished_run_changes_no_table(finished):
 
 
 def test_catalog_paths_are_confined_to_the_store(finished, tmp_path):
-    import shutil
-
     root, _ = finished
     store = tmp_path / "s"
     shutil.copytree(root / "s", store)

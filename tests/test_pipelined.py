@@ -68,6 +68,7 @@ def test_the_next_round_trains_while_this_round_is_estimated(pipelined):
     assert overlaps == 3  # with the barrier (``run``) no round r+1 job starts before round r's collect ends
 
 
+@pytest.mark.fault
 def test_a_killed_pipelined_run_resumes_to_the_same_tables(pipelined, tmp_path):
     task, store = pipelined
     killed_and_resumed(task, tmp_path, "p", "--checkpoint-every", "5", train_jobs=5)
@@ -89,6 +90,7 @@ def test_inline_runs_the_oldest_round_first(tmp_path):
     assert order[7:10] == [("train", 2)] * 3
 
 
+@pytest.mark.fault
 def test_adaptive_budgets_lag_a_round_too(tmp_path):
     """Pipelined, round i+1 starts before round i's estimate: its stop prior is round i-1's estimated success."""
     task = tmp_path / "budgets.toml"

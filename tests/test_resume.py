@@ -4,7 +4,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,20 +15,13 @@ from avi_orch import open_store
 from avi_orch.stages import STAGES, JobSpec
 from avi_orch.store import read_payload
 
-from .conftest import JOBS
+from .conftest import TINY, cli, run_cli
 
-TINY = JOBS / "four_rooms_tiny.toml"
+pytestmark = pytest.mark.fault  # the whole module (see pyproject's markers)
+
 COLS = {"evaluations": ["iteration", "samples", "success_rate", "discounted_return", "plan"],
         "adp": ["iteration", "source", "option", "target", "successor", "probability", "reward"],
         "plans": ["iteration", "region", "value", "option", "target"]}
-
-
-def cli(*args, **kw):
-    return [sys.executable, "-m", "avi_orch.cli", *map(str, args)]
-
-
-def run_cli(*args, timeout=300, **kw):
-    return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout, **kw)
 
 
 def tables(store_path, run):
@@ -38,11 +30,9 @@ def tables(store_path, run):
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    path = tmp_path_factory.mktemp("reference")
-    out = run_cli("run", TINY, "--store", path, "--name", "ref")
-    assert out.returncode == 0, out.stderr
-    return tables(path, "ref")
+def reference(tiny_reference):
+    """The tables of the session's uninterrupted tiny run."""
+    return tables(tiny_reference, "ref")
 
 
 def assert_same_tables(store_path, run, reference):

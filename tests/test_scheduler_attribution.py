@@ -80,6 +80,7 @@ def stop(proc: subprocess.Popen) -> str:
     return err
 
 
+@pytest.mark.fault
 def test_only_the_job_whose_worker_was_killed_is_charged_an_attempt(coordinator):
     store, proc = coordinator
     wait_for(lambda: len(begun(store)) >= 2, proc, timeout=60)
@@ -104,6 +105,7 @@ def test_only_the_job_whose_worker_was_killed_is_charged_an_attempt(coordinator)
     assert (jobs[jobs.key == victim["key"]].attempt == 2).any()  # retried as its second attempt
 
 
+@pytest.mark.fault
 def test_a_worker_killed_between_jobs_charges_none(coordinator):
     store, proc = coordinator
 

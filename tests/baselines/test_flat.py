@@ -84,6 +84,7 @@ def test_flat_run_fills_the_evaluations_table_and_counts_only_training(flat_refe
     assert plans[plans.region == "door(0,0)-(0,1)"].option.unique().tolist() == [0]
 
 
+@pytest.mark.fault
 def test_flat_run_resumes_after_a_kill_with_identical_tables(flat_file, flat_reference, tmp_path):
     store = tmp_path / "s"
     killed_and_resumed(flat_file, store, "r", "--checkpoint-every", "10")

@@ -107,11 +107,13 @@ def test_hiro_run_through_the_pool_fills_the_tables(reference):
     assert np.isfinite(training.critic_loss.iloc[-5:]).all()  # both levels train
 
 
+@pytest.mark.fault
 def test_hiro_run_resumes_after_a_kill_with_identical_tables(reference, tmp_path):
     killed_and_resumed(TINY, tmp_path / "s", "r", "--checkpoint-steps", "200")
     assert_equal_tables(tmp_path / "s", "r", reference, "ref", ["evaluations", "training"])
 
 
+@pytest.mark.fault
 def test_hiro_runs_on_the_ant_through_the_pool_and_resumes(tmp_path):
     path = tmp_path / "ant_hiro.toml"
     path.write_text(ant_tiny_text())

@@ -38,11 +38,11 @@ high = [7.0, 7.0]
 kind = "explicit"
 list = [["start", "goal"]]
 [learner]
-steps = 15000
+steps = 10000
 env_variant = "hiro"
 action_noise = 0.5   # the budget's: the reference's 0.1 barely moves the initial low level
 """
-STEPS = 15000
+STEPS = 10000
 
 
 def final_distances(agent: Agent, starts: np.ndarray) -> np.ndarray:

@@ -108,6 +108,7 @@ def test_spectrl_run_learns_through_the_pool_and_fills_the_tables(reference):
     assert set(training.step_size) <= {0.2, 0.1, 0.05}
 
 
+@pytest.mark.fault
 def test_spectrl_run_resumes_after_a_kill_mid_training_with_identical_tables(reference, tmp_path):
     killed_and_resumed(TINY, tmp_path / "s", "r", "--checkpoint-every", "3")
     assert_equal_tables(tmp_path / "s", "r", reference, "ref", ["evaluations", "training"])
@@ -182,6 +183,7 @@ def test_compiled_product_rollouts_match_the_numpy_ones(greedy):
     np.testing.assert_allclose(a.visited, c.visited, rtol=0, atol=1e-9)  # the policy's sums differ in order only
 
 
+@pytest.mark.fault
 def test_spectrl_runs_on_the_ant_through_the_pool_and_resumes(tmp_path):
     """The reference's ant settings at tiny budgets: the policy sees the ant's 30 observations and the
     register, the monitor the torso's position; a kill mid-training resumes to identical tables."""

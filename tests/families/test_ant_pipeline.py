@@ -146,14 +146,15 @@ def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, mon
         np.testing.assert_array_equal(replay_a[k], replay_b[k])
 
 
+@pytest.mark.fault
 def test_sigkilled_ant_run_resumes_to_the_same_tables(tmp_path):
-    text = SMOKE.read_text().replace("steps = 300", "steps = 1200").replace("rounds = 2", "rounds = 1")
+    text = SMOKE.read_text().replace("steps = 300", "steps = 600").replace("rounds = 2", "rounds = 1")
     task_file = tmp_path / "ant.toml"
     task_file.write_text(text)
-    ref = run_cli("run", task_file, "--store", tmp_path / "a", "--name", "r", "--checkpoint-steps", "300")
+    ref = run_cli("run", task_file, "--store", tmp_path / "a", "--name", "r", "--checkpoint-steps", "200")
     assert ref.returncode == 0, ref.stderr
     store_b = tmp_path / "b"
-    proc = subprocess.Popen(cli("run", task_file, "--store", store_b, "--name", "r", "--checkpoint-steps", "300"),
+    proc = subprocess.Popen(cli("run", task_file, "--store", store_b, "--name", "r", "--checkpoint-steps", "200"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     wait_for(lambda: any((store_b / "checkpoints").glob("*.replay.npz")) if (store_b / "checkpoints").exists()
              else False, proc)

@@ -187,6 +187,7 @@ def test_an_unwritable_store_is_one_line(made, mount):
 
 
 @pytest.mark.parametrize("free_kib", [120, 400])
+@pytest.mark.fault
 def test_a_full_disk_ends_the_run_with_one_line_and_marks_it_interrupted(tmp_path, mount, free_kib):
     disk = mount("disk", "size=2m")
     filler = disk / "filler"  # leaves free_kib: the run fails part-way, wherever that falls

@@ -44,14 +44,9 @@ def files_under(folder: Path) -> dict[str, bytes]:
 
 
 @pytest.fixture(scope="module")
-def made(tmp_path_factory) -> tuple[Path, dict[str, pd.DataFrame]]:
-    """A finished two-round run of the tiny task, and its tables."""
-    root = tmp_path_factory.mktemp("made")
-    task = root / "tiny.toml"
-    task.write_text(TINY.read_text().replace("rounds = 3", "rounds = 2"))
-    out = run_cli("run", task, "--store", root / "s", "--name", RUN, "--workers", "0")
-    assert out.returncode == 0, out.stderr
-    return root / "s", tables(root / "s")
+def made(tiny_finished) -> tuple[Path, dict[str, pd.DataFrame]]:
+    """The session's finished two-round run of the tiny task (read only), and its tables."""
+    return tiny_finished[0], tables(tiny_finished[0])
 
 
 @pytest.fixture

@@ -24,6 +24,8 @@ from avi_orch.store.objects import LEASE, process_space
 from ..test_hostile_input import one_line_error, slow_task
 from ..test_resume import COLS, TINY, cli, run_cli
 
+pytestmark = pytest.mark.fault  # the whole module (see pyproject's markers)
+
 
 def s3(s3_env) -> s3fs.S3FileSystem:
     return s3fs.S3FileSystem(skip_instance_cache=True)
@@ -35,12 +37,10 @@ def tables(url: str, catalog: Path, run: str) -> dict[str, pd.DataFrame]:
 
 
 @pytest.fixture(scope="module")
-def local_reference(tmp_path_factory):
-    path = tmp_path_factory.mktemp("local")
-    out = run_cli("run", TINY, "--store", path / "s", "--workers", "2")
-    assert out.returncode == 0, out.stderr
-    store = open_store(path / "s")
-    return {name: store.table(name, run="four-rooms-tiny")[cols].reset_index(drop=True) for name, cols in COLS.items()}
+def local_reference(tiny_reference):
+    """The tables of the session's tiny run on a local store (the pool of two)."""
+    store = open_store(tiny_reference, readonly=True)
+    return {name: store.table(name, run="ref")[cols].reset_index(drop=True) for name, cols in COLS.items()}
 
 
 def uploaded(store: Store, scratch: Path, kind: str, key: str, payload):

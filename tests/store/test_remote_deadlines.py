@@ -23,6 +23,8 @@ from avi_orch.store.objects import LEASE, CoordinatorLease, RemoteObjects, open_
 from ..test_hostile_input import one_line_error, slow_task
 from ..test_resume import cli, run_cli, wait_for
 
+pytestmark = pytest.mark.fault  # the whole module (see pyproject's markers)
+
 DEADLINE = 2.0
 MARGIN = 3.0  # thread start, a loaded machine
 

@@ -54,8 +54,10 @@ def main() -> None:
     if not isinstance(task.learner, TD3Config):
         sys.exit(f"edge_bench: error: {args.task} trains its options with {task.learner_kind!r}; give a TD3 task")
     names = task.regions.names
-    source, _, target = args.edge.partition("-")
-    if source not in names or target not in names or names.index(target) not in task.edges[names.index(source)]:
+    # region names may hold hyphens themselves (AntPush's top-left): split where both halves are names
+    splits = [(s, t) for s in names for t in names if args.edge == f"{s}-{t}"]
+    source, target = splits[0] if splits else ("", "")
+    if not splits or names.index(target) not in task.edges[names.index(source)]:
         sys.exit(f"edge_bench: error: --edge {args.edge!r} is not an edge of {args.task}; its regions are {names}")
     problem = FAMILIES.get(task.family).problem(task.problem())
     q, t = names.index(source), names.index(target)

@@ -386,8 +386,13 @@ def logged_refs(at: Where, name: str) -> dict[tuple[str, str, str, int], dict[st
 
 def job_log_refs(at: Where, name: str) -> dict[tuple[str, str, str, int], dict[str, Any]]:
     """The refs a run's job log implies: each stage, edge and round's last finished job (its wall clock
-    from the run's start), for slots whose ``refs.jsonl`` line was lost."""
-    found: dict[tuple[str, str, str, int], dict[str, Any]] = {}
+    from the run's start), for slots whose ``refs.jsonl`` line was lost or is older."""
+    return {slot: history[-1] for slot, history in job_log_history(at, name).items()}
+
+
+def job_log_history(at: Where, name: str) -> dict[tuple[str, str, str, int], list[dict[str, Any]]]:
+    """Every finished job of a run's job log as a ref, per stage, edge and round, oldest first."""
+    found: dict[tuple[str, str, str, int], list[dict[str, Any]]] = {}
     created = None
     try:
         created = float(json.loads(at.objects.read(f"runs/{name}/run.json"))["created"])
@@ -403,20 +408,26 @@ def job_log_refs(at: Where, name: str) -> dict[tuple[str, str, str, int], dict[s
                 continue
             ref = {"run": name, "key": row["key"], "stage": row["kind"], "edge": row["edge"],
                    "round": int(row["round"]), "wall_seconds": float(row["end"]) - (created or float(row["start"]))}
-            slot = _ref_slot(ref)
-            if slot not in found or found[slot]["wall_seconds"] <= ref["wall_seconds"]:
-                found[slot] = ref
+            found.setdefault(_ref_slot(ref), []).append(ref)
+    for history in found.values():
+        history.sort(key=lambda r: r["wall_seconds"])  # stable: of equal times, the later line
     return found
 
 
 def expected_refs(at: Where, name: str, artifacts: dict[str, dict[str, Any]]
                   ) -> dict[tuple[str, str, str, int], dict[str, Any]]:
     """Every ref a run's files say it has: ``refs.jsonl``, then its job log (with the companions each
-    finished job's artifact names) for slots that file lacks."""
+    finished job's artifact names) for slots that file lacks, and for slots whose job ran again after
+    the job of that file's ref (a coordinator killed between a job's log line and its ref: the newer
+    artifact, if the catalog holds it, is the one the run goes on from)."""
     refs = logged_refs(at, name)
-    for slot, ref in job_log_refs(at, name).items():
+    for slot, history in job_log_history(at, name).items():
+        ref = history[-1]
         if slot in refs:
-            continue
+            keys = [r["key"] for r in history]
+            older = refs[slot]["key"] in keys and keys.index(refs[slot]["key"]) < len(keys) - 1
+            if not (older and ref["key"] != refs[slot]["key"] and ref["key"] in artifacts):
+                continue
         refs[slot] = ref
         meta = artifacts.get(ref["key"], {}).get("meta") or "{}"
         try:
@@ -437,9 +448,10 @@ def run_findings(at: Where, artifacts: dict[str, dict[str, Any]], runs: dict[str
     lacking: dict[str, int] = {}
     for name in sorted(runs):
         for slot, ref in sorted(expected_refs(at, name, artifacts).items()):
-            if slot not in have and ref["key"] in artifacts:
+            if have.get(slot) != ref["key"] and ref["key"] in artifacts:
+                had = f" (it has {have[slot]})" if slot in have else ""
                 found.append(("lost refs", f"run {name}: {slot[1]} {slot[2] or '-'} round {slot[3]} -> {ref['key']} "
-                                           "is in its files but not in the catalog"))
+                                           f"is in its files but not in the catalog{had}"))
     for ref in refs:
         if ref["run"] in runs and ref["key"] not in artifacts:
             lacking[ref["run"]] = lacking.get(ref["run"], 0) + 1

@@ -17,8 +17,9 @@ import pytest
 import s3fs
 
 from avi_orch.store import Store, StoreUnavailable
-from avi_orch.store import objects as store_objects
-from avi_orch.store.objects import LEASE, CoordinatorLease, RemoteObjects, open_objects
+from avi_orch.store import remote as store_remote
+from avi_orch.store.objects import LEASE, CoordinatorLease, open_objects
+from avi_orch.store.remote import RemoteObjects
 
 from ..test_hostile_input import one_line_error, slow_task
 from ..test_resume import cli, run_cli, wait_for
@@ -81,7 +82,7 @@ class Relay:
 
 def fresh_filesystems() -> None:
     """Forget the opened stores and s3fs's instances: the next open reads the endpoint and deadline anew."""
-    store_objects._OPENED.clear()
+    store_remote._OPENED.clear()
     s3fs.S3FileSystem.clear_instance_cache()
 
 
@@ -177,7 +178,9 @@ def test_a_run_whose_store_stops_answering_ends_with_one_line_and_is_marked_inte
         lines = err.strip().splitlines()
         assert proc.returncode == 1 and lines[-1].startswith("avi-orch: error: the store "), err
         assert f"no answer within {DEADLINE:g} s" in lines[-1] and "'avi-orch resume r' goes on" in lines[-1]
-        assert "Traceback" not in err and took < 20, (took, err)  # the first call's deadline, then the clean-up's
+        # the first call's deadline, then the clean-up's and the pool's shutdown: seconds, where a store
+        # without deadlines held the run for minutes (20.5 s seen with two test suites on 2 cores)
+        assert "Traceback" not in err and took < 40, (took, err)
         relay.frozen.clear()
         status = run_cli("status", "r", "--store", url, "--catalog", catalog, env=env, timeout=60)
         assert status.returncode == 0 and "status interrupted" in status.stdout, status.stdout + status.stderr

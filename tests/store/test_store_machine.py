@@ -150,3 +150,18 @@ class StoreMachine(RuleBasedStateMachine):
 StoreMachine.TestCase.settings = settings(max_examples=30, stateful_step_count=14, deadline=None,
                                           suppress_health_check=[HealthCheck.too_slow])
 test_no_referenced_payload_is_ever_lost = StoreMachine.TestCase
+
+
+def test_a_slot_rerun_whose_ref_was_not_written_keeps_its_payload_through_gc() -> None:
+    """Found by the machine: a slot's job ran again (new code, a new key), was logged, and its coordinator
+    died before the ref. The job log's newer key is what the run uses, so gc may not take it."""
+    machine = StoreMachine()
+    try:
+        machine.make_runs()
+        machine.job(run="a", slot=0, killed=False)
+        machine.fsck_yes()
+        machine.job(run="a", slot=0, killed=True)
+        machine.gc()
+        machine.no_referenced_payload_is_lost()
+    finally:
+        machine.teardown()

@@ -103,6 +103,24 @@ def draw_curves(data: pd.DataFrame, out: str | Path, x: str = "samples", y: str 
     return data
 
 
+def draw_runs(ev: pd.DataFrame, out: str | Path, x: str = "samples", y: str = "success") -> pd.DataFrame:
+    """One line per run (seed), each out to its own last round: for a few seeds whose run lengths
+    differ (runs stopped at a target), where ``curves_of``'s mean stops at the shortest run. Returns
+    the points drawn (task, run, iteration, x, y)."""
+    ev = ev.assign(minutes=ev.wall_seconds / 60.0)
+    ycol = Y_COLUMNS[y][0]
+    data = pd.DataFrame({"task": ev.task, "run": ev.run, "iteration": ev.iteration, "x": ev[x], "y": ev[ycol]})
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for (task, run), d in data.groupby(["task", "run"], sort=False):
+        ax.plot(d.x, d.y, marker="o", markersize=3, label=f"{task}: {run}")
+    ax.set_xlabel(X_LABELS[x])
+    ax.set_ylabel(Y_COLUMNS[y][1])
+    ax.set_ylim(-0.02, 1.02 if y == "success" else None)
+    ax.set_title(textwrap.fill(" vs ".join(data.task.unique()) + f": {Y_COLUMNS[y][1]}, each run", 70), fontsize=10)
+    _save(fig, ax, out)
+    return data
+
+
 def transfer_data(store: Store, learning_runs: list[str], transfer_runs: list[str], bands: str = "std") -> pd.DataFrame:
     """Facts §7.3 (d): the first (up to 3) rounds of A-AVI learning a task, and the transfer
     (``transfer_of`` on the store's evaluations)."""

@@ -257,10 +257,11 @@ def summary(ev: pd.DataFrame, threshold: float = 0.9) -> pd.DataFrame:
 
 def redraw(folder: str | Path, out: str | Path) -> tuple[list[Path], pd.DataFrame]:
     """The figures meta.json lists for the experiment in ``folder``, written to ``out``, and its
-    summary table. A figure is ``{"file", "x": samples|minutes, "y": success|return, "bands"}`` or
-    ``{"file", "kind": "transfer"}`` (learning runs against transfer runs); ``{experiment}`` in a
-    file name is the experiment's name."""
-    from avi_orch.figures import draw_transfer, plot_curves_of, transfer_of
+    summary table. A figure is ``{"file", "x": samples|minutes, "y": success|return, "bands"}`` (the
+    mean over seeds), ``{"file", "kind": "runs", "x", "y"}`` (one line per run) or ``{"file", "kind":
+    "transfer"}`` (learning runs against transfer runs); ``{experiment}`` in a file name is the
+    experiment's name."""
+    from avi_orch.figures import draw_runs, draw_transfer, plot_curves_of, transfer_of
 
     folder, out = Path(folder), Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -277,6 +278,8 @@ def redraw(folder: str | Path, out: str | Path) -> tuple[list[Path], pd.DataFram
             transfer = ev.task.str.endswith("(R-AVI, reused options)")
             learning, moved = ev[~transfer], ev[transfer]
             draw_transfer(transfer_of(learning, moved, bands), png, learning.run.nunique(), moved.run.nunique())
+        elif fig.get("kind") == "runs":
+            draw_runs(ev, png, fig.get("x", "samples"), fig.get("y", "success"))
         else:
             plot_curves_of(ev, png, fig.get("x", "samples"), fig.get("y", "success"), bands)
         written.append(png)

@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from avi_orch import open_store
 from avi_orch.cli import main
-from avi_orch.figures import plot_curves, plot_transfer, show_map
+from avi_orch.figures import draw_runs, plot_curves, plot_transfer, show_map
 
 from .conftest import JOBS
 
@@ -133,3 +133,13 @@ def test_sweep_interleaves_runs_on_one_pool(tmp_path):
     assert "mean ± std over the 2 runs:" in res.output
     expected = f"{r2.success_rate.mean():.3f} ± {r2.success_rate.std(ddof=0):.3f}"
     assert any(line.split()[:2] == ["2", "2"] and expected in line for line in res.output.splitlines())
+
+
+def test_draw_runs_draws_each_run_to_its_own_last_round(tmp_path):
+    ev = pd.DataFrame({"task": "t", "run": ["a", "a", "a", "b", "b"], "iteration": [1, 2, 3, 1, 2],
+                       "samples": [10, 20, 30, 10, 20], "success_rate": [0.0, 0.5, 0.9, 0.1, 0.8],
+                       "discounted_return": 0.0, "wall_seconds": [60, 120, 180, 60, 120]})
+    data = draw_runs(ev, tmp_path / "runs.png", "minutes", "success")
+    assert (tmp_path / "runs.png").stat().st_size > 0
+    assert data.groupby("run").iteration.max().to_dict() == {"a": 3, "b": 2}  # nothing cut to the shortest run
+    assert data.x.tolist() == [1.0, 2.0, 3.0, 1.0, 2.0] and data.y.tolist() == [0.0, 0.5, 0.9, 0.1, 0.8]

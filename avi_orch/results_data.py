@@ -255,6 +255,20 @@ def summary(ev: pd.DataFrame, threshold: float = 0.9) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def check_figure(folder: Path, fig: Any) -> None:
+    """A meta.json figure entry that ``redraw`` can draw, or one ``ValueError`` line naming the field."""
+    from avi_orch.figures import BANDS, X_LABELS, Y_COLUMNS
+
+    where = f"{folder / 'meta.json'}: figure {fig.get('file') if isinstance(fig, dict) else fig!r}"
+    if not isinstance(fig, dict) or not isinstance(fig.get("file"), str):
+        raise ValueError(f"{where}: give each figure as an object with a \"file\" name")
+    for field, allowed, default in (("kind", (None, "runs", "transfer"), None), ("x", tuple(X_LABELS), "samples"),
+                                    ("y", tuple(Y_COLUMNS), "success"), ("bands", tuple(BANDS), "std")):
+        if fig.get(field, default) not in allowed:
+            names = ", ".join(repr(a) for a in allowed if a is not None)
+            raise ValueError(f"{where}: {field} {fig[field]!r} is not one of {names}")
+
+
 def redraw(folder: str | Path, out: str | Path) -> tuple[list[Path], pd.DataFrame]:
     """The figures meta.json lists for the experiment in ``folder``, written to ``out``, and its
     summary table. A figure is ``{"file", "x": samples|minutes, "y": success|return, "bands"}`` (the
@@ -272,6 +286,7 @@ def redraw(folder: str | Path, out: str | Path) -> tuple[list[Path], pd.DataFram
     ev = labelled(data)
     written = []
     for fig in data["meta"].get("figures", DEFAULT_FIGURES):
+        check_figure(folder, fig)
         png = out / fig["file"].format(experiment=experiment)
         bands = fig.get("bands", "std")
         if fig.get("kind") == "transfer":

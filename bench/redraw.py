@@ -36,7 +36,10 @@ def main(argv: list[str] | None = None) -> None:
     if not folders:
         ap.error(f"no experiment folders (with evaluations.csv) under {args.data}")
     for folder in folders:
-        written, table = redraw(folder, args.out)
+        try:
+            written, table = redraw(folder, args.out)
+        except ValueError as exc:
+            sys.exit(f"redraw: error: {exc}")
         print(f"## {folder.name}\n\n{markdown_table(table)}\n")
         print(f"wrote {', '.join(p.name for p in written)}\n")
 

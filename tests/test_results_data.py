@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from avi_orch import open_store
 from avi_orch.cli import main
 from avi_orch.figures import curve_data, curves_of
-from avi_orch.results_data import export, labelled, read_experiment, select_runs
+from avi_orch.results_data import check_figure, export, labelled, read_experiment, select_runs
 
 from .conftest import JOBS
 
@@ -146,3 +146,10 @@ def test_paper_preset_gives_spectrl_its_iterations_per_environment() -> None:
         sets = dict(o.split("=") for o in experiments.budget(stem, args))
         total[stem] = int(sets["avi.rounds"]) * int(sets["learner.iterations"])
     assert total == {"nine_rooms_spectrl": 50_000, "sixteen_rooms_spectrl": 80_000}  # facts §8.1
+
+
+@pytest.mark.parametrize(("field", "value"), [("kind", "bogus"), ("x", "foo"), ("y", "loss"), ("bands", "wide")])
+def test_a_figure_redraw_cannot_draw_is_one_line_naming_the_field(tmp_path: Path, field: str, value: str) -> None:
+    with pytest.raises(ValueError, match=f"figure 'f.png': {field} '{value}' is not one of"):
+        check_figure(tmp_path, {"file": "f.png", field: value})
+    check_figure(tmp_path, {"file": "f.png", "kind": "runs", "x": "minutes", "y": "return"})  # a good one passes

@@ -384,14 +384,9 @@ def logged_refs(at: Where, name: str) -> dict[tuple[str, str, str, int], dict[st
     return latest
 
 
-def job_log_refs(at: Where, name: str) -> dict[tuple[str, str, str, int], dict[str, Any]]:
-    """The refs a run's job log implies: each stage, edge and round's last finished job (its wall clock
-    from the run's start), for slots whose ``refs.jsonl`` line was lost or is older."""
-    return {slot: history[-1] for slot, history in job_log_history(at, name).items()}
-
-
 def job_log_history(at: Where, name: str) -> dict[tuple[str, str, str, int], list[dict[str, Any]]]:
-    """Every finished job of a run's job log as a ref, per stage, edge and round, oldest first."""
+    """Every finished job of a run's job log as a ref, per stage, edge and round, oldest first (by its
+    wall clock from the run's start): the last one is the ref the job log implies."""
     found: dict[tuple[str, str, str, int], list[dict[str, Any]]] = {}
     created = None
     try:
@@ -424,9 +419,9 @@ def expected_refs(at: Where, name: str, artifacts: dict[str, dict[str, Any]]
     for slot, history in job_log_history(at, name).items():
         ref = history[-1]
         if slot in refs:
-            keys = [r["key"] for r in history]
-            older = refs[slot]["key"] in keys and keys.index(refs[slot]["key"]) < len(keys) - 1
-            if not (older and ref["key"] != refs[slot]["key"] and ref["key"] in artifacts):
+            earlier = [r["key"] for r in history[:-1]]
+            superseded = refs[slot]["key"] in earlier and ref["key"] != refs[slot]["key"]
+            if not (superseded and ref["key"] in artifacts):
                 continue
         refs[slot] = ref
         meta = artifacts.get(ref["key"], {}).get("meta") or "{}"

@@ -8,7 +8,7 @@ EVAL_COLUMNS = ["run", "iteration", "samples", "success_rate", "discounted_retur
 
 
 TABLE_LIMIT = 200  # rows the terminal table shows unless --limit says otherwise
-EPOCH_COLUMNS = ("start", "end")  # the jobs table's times: seconds since the epoch in the store
+EPOCH_COLUMNS = ("queued", "start", "end")  # the jobs table's times: seconds since the epoch in the store
 
 
 def format_table(df: pd.DataFrame, fmt: str = "table", limit: int | None = None) -> str:

@@ -112,6 +112,7 @@ class Scheduler:
         # overtakes the queued jobs of a later round instead of waiting behind them.
         self.slots = slots
         self._deaths: WorkerDeaths | None = None  # the current process pool's dead workers, once it broke
+        self._queued: dict[str, float] = {}  # key -> when its current attempt was handed to the executor
 
     def wall(self) -> float:
         return time.time() - self.t0
@@ -146,7 +147,8 @@ class Scheduler:
         end = result.end if result else time.time()
         self.store.log_job(self.run, {
             "run": self.run, "key": spec.key, "kind": spec.kind, "edge": spec.edge, "round": spec.round,
-            "status": status, "attempt": spec.attempt, "start": start, "end": end, "seconds": end - start,
+            "status": status, "attempt": spec.attempt, "queued": self._queued.get(spec.key, start),
+            "start": start, "end": end, "seconds": end - start,
             "samples": int(result.meta.get("samples", 0)) if result and status == "done" else 0,
             "worker_pid": result.pid if result else -1 if pid is None else pid, "error": error[-4000:],
         })
@@ -314,6 +316,7 @@ class Scheduler:
 
     def _submit(self, spec: JobSpec, futures: dict[Future, JobSpec]) -> None:
         executor = self._executor()
+        self._queued[spec.key] = time.time()
         # workers of a remote store fetch the inputs, run in a local scratch, upload the outputs
         args: tuple[Any, ...] = (execute_staged, spec, self.store.objects.url) if self.store.objects.remote else (
             execute, spec)

@@ -25,7 +25,7 @@ def pipelined(tmp_path_factory):
     path = tmp_path_factory.mktemp("pipelined")
     task = path / "pipelined.toml"
     task.write_text(PIPELINED)
-    out = run_cli("run", task, "--store", path / "store", "--name", "p")
+    out = run_cli("run", task, "--store", path / "store", "--name", "p", "--workers", "2")
     assert out.returncode == 0, out.stderr
     return task, open_store(path / "store")
 
@@ -58,14 +58,25 @@ def test_evaluations_count_every_sample_up_to_their_round(pipelined):
     np.testing.assert_array_equal(ev.samples, counted)
 
 
-def test_the_next_round_trains_while_this_round_is_estimated(pipelined):
-    _, store = pipelined
-    jobs = store.table("jobs", run="p").query("status == 'done'")
-    overlaps = 0
-    for r in range(1, 4):
-        chain_end = jobs[(jobs["round"] == r) & jobs.kind.isin(["estimate", "plan", "collect"])].end.max()
-        overlaps += int((jobs[(jobs["round"] == r + 1) & (jobs.kind == "train")].start < chain_end).any())
-    assert overlaps == 3  # with the barrier (``run``) no round r+1 job starts before round r's collect ends
+def next_round_queued_before_collected(store, run: str, rounds: int) -> list[bool]:
+    """Per round r: was round r+1's first train job handed to the executor before round r's collect ended?"""
+    jobs = store.table("jobs", run=run).query("status == 'done'")
+    assert (jobs.queued <= jobs.start).all()
+    return [bool(jobs[(jobs["round"] == r + 1) & (jobs.kind == "train")].queued.min()
+                 < jobs[(jobs["round"] == r) & (jobs.kind == "collect")].end.max()) for r in range(1, rounds)]
+
+
+def test_the_next_round_is_queued_before_this_round_is_collected(pipelined, tiny_reference):
+    """Round r+1's first train job is ready no later than round r's collect (both wait for round r-1's
+    collect; the collect also waits for round r's plan), and with a slot spare for it (at most round
+    r-1's evaluation runs beside that collect) it is handed to the pool before the collect ends. With
+    the barrier (``pipelined = false``) it is queued only after the coordinator has the collect.
+
+    Compared by when jobs were queued, not started: a worker that the OS leaves waiting a few
+    milliseconds may begin round r+1 after round r's short collect, though the two were sent together."""
+    assert next_round_queued_before_collected(pipelined[1], "p", 4) == [True] * 3
+    # the same task with the barrier, run by the same pool of two
+    assert next_round_queued_before_collected(open_store(tiny_reference), "ref", 3) == [False] * 2
 
 
 @pytest.mark.fault

@@ -552,9 +552,10 @@ class Store:
                                                       "--store %s --yes' sets it aside", name, type(exc).__name__,
                                                       self.location)
         if not tables:
-            return pd.DataFrame(columns=["run", "key", "kind", "edge", "round", "status", "attempt", "start",
-                                         "end", "seconds", "samples", "worker_pid", "error"])
-        df = pa.concat_tables(tables).to_pandas(use_threads=False)
+            return pd.DataFrame(columns=["run", "key", "kind", "edge", "round", "status", "attempt", "queued",
+                                         "start", "end", "seconds", "samples", "worker_pid", "error"])
+        # promote: the rows of stores from before a column was added (``queued``) read as null there
+        df = pa.concat_tables(tables, promote_options="default").to_pandas(use_threads=False)
         return df.sort_values(["start", "run"], ignore_index=True)
 
 

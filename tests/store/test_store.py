@@ -128,3 +128,14 @@ def test_gc_lists_then_removes_unreferenced_artifacts(tmp_path):
     assert real.exit_code == 0 and "removed 1" in real.output
     assert not (tmp_path / orphan.path).exists() and (tmp_path / kept.path).exists()
     assert store.ref(orphan.key) is None and store.ref(kept.key) is not None
+
+
+def test_a_job_log_from_before_the_queued_column_reads_beside_a_new_one(tmp_path):
+    store = Store(tmp_path)
+    row = {"run": "r", "key": "k1", "kind": "train", "edge": "a->b", "round": 1, "status": "done", "attempt": 1,
+           "start": 10.0, "end": 12.0, "seconds": 2.0, "samples": 5, "worker_pid": 7, "error": ""}
+    store.log_job("r", row)  # as written before ``queued`` was logged
+    store.log_job("r", row | {"key": "k2", "queued": 19.5, "start": 20.0, "end": 21.0, "seconds": 1.0})
+    jobs = store.table("jobs", run="r")
+    assert jobs.key.tolist() == ["k1", "k2"]
+    assert np.isnan(jobs.queued.iloc[0]) and jobs.queued.iloc[1] == 19.5

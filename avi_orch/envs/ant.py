@@ -64,7 +64,10 @@ def ant_xml_path() -> str:
     return os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "ant.xml")
 
 
-def build_spec(maze: MazeSpec) -> mujoco.MjSpec:
+def build_spec(maze: MazeSpec, push_block_size: float = 1.0) -> mujoco.MjSpec:
+    """The maze's model. ``push_block_size``: AntPush's block side as a fraction of its cell (the
+    reference's 1 leaves it flush with the walls at three corners, which hold it; see
+    ``bench/block_force.py``)."""
     spec = mujoco.MjSpec.from_file(ant_xml_path())
     spec.option.timestep = TIMESTEP
     # The reference sets these in the default class, so they hold for the ant's geoms and the floor too;
@@ -95,7 +98,7 @@ def build_spec(maze: MazeSpec) -> mujoco.MjSpec:
                            size=[half, half, WALL_HEIGHT / 2], pos=[x, y, base + WALL_HEIGHT / 2], conaffinity=1,
                            rgba=[0.4, 0.4, 0.4, 1])
         if v == M:
-            shrink = 0.99 if maze.block == "fall" else 1.0
+            shrink = 0.99 if maze.block == "fall" else push_block_size
             body = world.add_body(name="block", pos=[x, y, base + WALL_HEIGHT / 2])
             axes = [(1, 0, 0), (0, 1, 0)] if maze.block == "push" else [(0, 1, 0), (0, 0, 1)]
             ranges = [None, None] if maze.block == "push" else [(-SCALING, SCALING), (-WALL_HEIGHT, 0.0)]
@@ -114,10 +117,23 @@ def build_spec(maze: MazeSpec) -> mujoco.MjSpec:
 
 
 @lru_cache(maxsize=4)
-def maze_model(maze: str) -> mujoco.MjModel:
+def maze_model(maze: str, push_block_size: float = 1.0) -> mujoco.MjModel:
     if maze not in MAZES:
         raise ValueError(f"maze: unknown maze {maze!r}; choose one of {sorted(MAZES)}")
-    return build_spec(MAZES[maze]).compile()
+    if not 0.9 <= push_block_size <= 1.0:
+        raise ValueError(f"push_block_size: {push_block_size!r} is outside [0.9, 1]")
+    return build_spec(MAZES[maze], push_block_size).compile()
+
+
+def pushed_block(model: mujoco.MjModel, newtons: float, seconds: float) -> float:
+    """AntPush's block displacement along x after a constant push east of ``seconds``, the ant parked
+    in the bottom-left cell (what holds the block: ``bench/block_force.py``)."""
+    data = mujoco.MjData(model)
+    data.qpos[0:2] = [-SCALING, 0.0]
+    data.xfrc_applied[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "block"), 0] = newtons
+    for _ in range(round(seconds / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    return float(data.qpos[15])
 
 
 STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS  # [time, qpos, qvel]: everything that evolves
@@ -135,9 +151,9 @@ class AntBatch:
     substeps of one control period for all rows in one ``mujoco.rollout`` call.
     """
 
-    def __init__(self, maze: str) -> None:
+    def __init__(self, maze: str, push_block_size: float = 1.0) -> None:
         self.maze = maze
-        self.model = maze_model(maze)
+        self.model = maze_model(maze, push_block_size)
         self.data = mujoco.MjData(self.model)
         self.n_block = 2 if MAZES[maze].block else 0
         self.nq, self.nv = self.model.nq, self.model.nv
@@ -213,10 +229,10 @@ class AntMazeEnv(gym.Env):
     RENDER_SIZE: ClassVar[int] = 480
 
     def __init__(self, maze: str = "AntMaze", goal: tuple[tuple[float, float], tuple[float, float]] | None = None,
-                 horizon: int | None = None, render_mode: str | None = None) -> None:
+                 horizon: int | None = None, render_mode: str | None = None, push_block_size: float = 1.0) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: {render_mode!r} is not supported; use None or 'rgb_array'")
-        self.batch = AntBatch(maze)
+        self.batch = AntBatch(maze, push_block_size)
         self.maze = MAZES[maze]
         self.model = self.batch.model
         self.data = mujoco.MjData(self.model)

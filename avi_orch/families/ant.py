@@ -43,6 +43,17 @@ class AntEnvConfig:
     option_horizon: int = setting(100, "Option step limit when training and estimating (`+ 1` steps).", gt=0,
                                   le=MAX_HORIZON)
     gamma: float = setting(0.99, "The ADP's discount (TD3's own is `learner.gamma`).", gt=0, lt=1)
+    push_block_size: float = setting(1.0, "AntPush's movable block: its side as a fraction of its 8×8 cell. 1: "
+                                          "the reference's, flush with the walls at three corners, which hold it "
+                                          "(it moves only under more than 1 N, at a fifth of the speed it has "
+                                          "clear of them); 0.99 clears them, as AntFall's block (RESULTS.md, "
+                                          "AntPush). AntPush only.", ge=0.9, le=1)
+
+
+def block_size(env: AntEnvConfig) -> dict[str, float]:
+    """``push_block_size`` where it changes the physics: the reference's block adds nothing to a
+    job's identity, so the runs made before the setting keep their keys' inputs."""
+    return {"push_block_size": env.push_block_size} if env.maze == "AntPush" and env.push_block_size != 1.0 else {}
 
 
 class AntProblem(Problem):
@@ -53,7 +64,7 @@ class AntProblem(Problem):
     def __init__(self, spec: dict[str, Any]) -> None:
         super().__init__(spec)
         self.maze: str = spec["maze"]
-        self.batch = AntBatch(self.maze)
+        self.batch = AntBatch(self.maze, spec.get("push_block_size", 1.0))
         self.obs_dim = self.state_dim = self.batch.obs_dim
 
     def initial_starts(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -106,7 +117,7 @@ class AntFamily(Family):
     def gym_env(self, task: Task) -> tuple[str, dict[str, Any]]:
         goal = task.regions.regions[task.regions.goal]
         return f"avi_orch/{task.env.maze}-v0", {"goal": (tuple(goal.low), tuple(goal.high)), "horizon": task.horizon,
-                                                "max_episode_steps": task.horizon + 1}
+                                                "max_episode_steps": task.horizon + 1} | block_size(task.env)
 
     def parse(self, raw: dict[str, Any]) -> EnvSection:
         env = build(AntEnvConfig, raw.get("env", {}), "env.")
@@ -135,7 +146,7 @@ class AntFamily(Family):
     def problem_spec(self, task: Task) -> dict[str, Any]:
         return {"env": "ant", "maze": task.env.maze, "regions": task.regions.to_list(), "initial": task.initial,
                 "goal": task.goal, "edges": task.edges, "gamma": task.gamma, "horizon": task.horizon,
-                "option_horizon": task.option_horizon}
+                "option_horizon": task.option_horizon} | block_size(task.env)
 
     def problem(self, spec: dict[str, Any]) -> AntProblem:
         return AntProblem(spec)

@@ -4,7 +4,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from avi_orch.envs.ant import MAZES, AntMazeEnv, cell_centres
+from avi_orch.envs.ant import MAZES, AntMazeEnv, cell_centres, maze_model, pushed_block
+from avi_orch.families import FAMILIES
+from avi_orch.task import parse_task
+
+from ..conftest import JOBS
 
 
 @pytest.mark.parametrize("maze, dims", [("AntMaze", 30), ("AntPush", 34), ("AntFall", 34)])
@@ -41,6 +45,28 @@ def test_push_block_moves_when_pushed():
     for _ in range(5):
         env.step(np.zeros(8))
     assert env.data.qpos[16] - before[1] > 0.05  # the block slid north
+
+
+def test_the_walls_at_its_corners_hold_the_reference_push_block():
+    """Flush with the walls (the reference's block), 1 N for 2 s leaves it where it lies and 3 N moves
+    it 0.5; cleared of them (0.99 of the cell) both move it, 3 N five times as far."""
+    flush, clear = maze_model("AntPush"), maze_model("AntPush", 0.99)
+    assert abs(pushed_block(flush, 1.0, 2.0)) < 0.03 and 0.3 < pushed_block(flush, 3.0, 2.0) < 0.7
+    assert pushed_block(clear, 1.0, 2.0) > 0.4 and pushed_block(clear, 3.0, 2.0) > 4 * pushed_block(flush, 3.0, 2.0)
+    with pytest.raises(ValueError, match="push_block_size"):
+        maze_model("AntPush", 0.5)
+
+
+def test_push_block_size_reaches_the_physics_and_the_key_only_when_set():
+    text = (JOBS / "ant_push.toml").read_text()
+    default, clear = parse_task(text), parse_task(text.replace("[env]\n", "[env]\npush_block_size = 0.99\n", 1))
+    family = FAMILIES.get("ant")
+    assert "push_block_size" not in family.problem_spec(default)  # the reference's block: the keys of old runs
+    spec = family.problem_spec(clear)
+    assert spec["push_block_size"] == 0.99
+    block = family.problem(spec).batch.model.geom("block_geom").size
+    np.testing.assert_allclose(block[:2], [3.96, 3.96])
+    assert family.gym_env(clear)[1]["push_block_size"] == 0.99
 
 
 def test_fall_block_drops_into_the_chasm():

@@ -147,14 +147,11 @@ def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, mon
 
 
 @pytest.mark.fault
-def test_sigkilled_ant_run_resumes_to_the_same_tables(tmp_path):
-    text = SMOKE.read_text().replace("steps = 300", "steps = 600").replace("rounds = 2", "rounds = 1")
-    task_file = tmp_path / "ant.toml"
-    task_file.write_text(text)
-    ref = run_cli("run", task_file, "--store", tmp_path / "a", "--name", "r", "--checkpoint-steps", "200")
-    assert ref.returncode == 0, ref.stderr
+def test_sigkilled_ant_run_resumes_to_the_same_tables(tmp_path, smoke_run):
+    """Killed 0.5 s after a TD3 job's first checkpoint, resumed: the smoke run's tables, uninterrupted."""
+    root, _, _ = smoke_run
     store_b = tmp_path / "b"
-    proc = subprocess.Popen(cli("run", task_file, "--store", store_b, "--name", "r", "--checkpoint-steps", "200"),
+    proc = subprocess.Popen(cli("run", SMOKE, "--store", store_b, "--name", "r", "--checkpoint-steps", "100"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     wait_for(lambda: any((store_b / "checkpoints").glob("*.replay.npz")) if (store_b / "checkpoints").exists()
              else False, proc)
@@ -164,11 +161,12 @@ def test_sigkilled_ant_run_resumes_to_the_same_tables(tmp_path):
     out = run_cli("resume", "r", "--store", store_b)
     assert out.returncode == 0, out.stderr
     cols = ["iteration", "samples", "success_rate", "discounted_return", "plan"]
-    a, b = open_store(tmp_path / "a"), open_store(store_b)
-    pd.testing.assert_frame_equal(a.table("evaluations", run="r")[cols], b.table("evaluations", run="r")[cols])
-    pd.testing.assert_frame_equal(a.table("adp", run="r"), b.table("adp", run="r"))
+    a, b = open_store(root), open_store(store_b)
+    pd.testing.assert_frame_equal(a.table("evaluations", run="smoke")[cols], b.table("evaluations", run="r")[cols])
+    pd.testing.assert_frame_equal(a.table("adp", run="smoke").drop(columns="run"),
+                                  b.table("adp", run="r").drop(columns="run"))
     trained = b.table("jobs", run="r").query("kind == 'train' and status == 'done'")
-    assert len(trained) == 3 and trained.key.nunique() == 3  # no finished job ran twice
+    assert len(trained) == 6 and trained.key.nunique() == 6  # no finished job ran twice
     assert any("resumed_from_step" in b.meta(k) for k in trained.key)  # the killed job went on from its checkpoint
 
 

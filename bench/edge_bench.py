@@ -68,21 +68,27 @@ def main() -> None:
     def sampler(n: int, rng: np.random.Generator) -> np.ndarray:
         return problem.initial_starts(q, n, rng)
 
+    def report(p: TD3Progress) -> None:
+        recent = p.history[-50:]
+        print(json.dumps({"edge": args.edge, "steps": p.steps, "wall_s": round(time.perf_counter() - start),
+                          "success": round(float(np.mean([h["success"] for h in recent])), 2),
+                          "distance": round(float(np.mean([h["distance"] for h in recent])), 2)}), flush=True)
+
     def on_episode(p: TD3Progress) -> None:
         nonlocal last
         if p.steps - last >= args.every:
             last = p.steps
-            recent = p.history[-50:]
-            print(json.dumps({"edge": args.edge, "steps": p.steps, "wall_s": round(time.perf_counter() - start),
-                              "success": round(float(np.mean([h["success"] for h in recent])), 2),
-                              "distance": round(float(np.mean([h["distance"] for h in recent])), 2)}), flush=True)
+            report(p)
 
     print(f"edge {args.edge} of {args.task}, seed {args.seed}, {args.steps:,} steps, settings {args.settings}",
           flush=True)
+    progress = TD3Progress()
     try:
-        train_td3(agent, env, sampler, TD3Progress(), task.learner.warmup, args.steps, on_episode)
+        train_td3(agent, env, sampler, progress, task.learner.warmup, args.steps, on_episode)
     except KeyboardInterrupt:  # it writes nothing, so nothing is lost
         sys.exit("edge_bench: interrupted")
+    if progress.steps > last:  # the budget's end, short of the next --every
+        report(progress)
 
 
 if __name__ == "__main__":

@@ -59,7 +59,8 @@ def test_the_walls_at_its_corners_hold_the_reference_push_block():
 
 def test_push_block_size_reaches_the_physics_and_the_key_only_when_set():
     text = (JOBS / "ant_push.toml").read_text()
-    default, clear = parse_task(text), parse_task(text.replace("[env]\n", "[env]\npush_block_size = 0.99\n", 1))
+    assert "push_block_size = 0.99 " in text  # the shipped task clears the block of the walls
+    default, clear = parse_task(text.replace("push_block_size = 0.99 ", "push_block_size = 1.0 ", 1)), parse_task(text)
     family = FAMILIES.get("ant")
     assert "push_block_size" not in family.problem_spec(default)  # the reference's block: the keys of old runs
     spec = family.problem_spec(clear)

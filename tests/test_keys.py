@@ -13,7 +13,7 @@ import pytest
 
 from avi_orch.keys import fingerprint, identity, module_closure, store_key
 
-from .conftest import JOBS, ROOT
+from .conftest import ROOT
 
 PRINT_FINGERPRINTS = (
     "import json; from avi_orch.stages import STAGES; "
@@ -117,14 +117,13 @@ def test_a_declared_code_version_stands_for_the_code(package_copy):
     assert changed(declared, fingerprints()) == evaluate  # bumping it recomputes
 
 
-def test_a_finished_run_reruns_only_the_stage_whose_code_changed_with_the_same_numbers(package_copy):
+def test_a_finished_run_reruns_only_the_stage_whose_code_changed_with_the_same_numbers(package_copy, tiny_finished):
     root, python, _, edit = package_copy
-    task = root / "tiny.toml"
-    task.write_text((JOBS / "four_rooms_tiny.toml").read_text().replace("rounds = 3", "rounds = 2"))
-    store = root / "store"
+    finished, tiny = tiny_finished  # made by this checkout's code, which the copy's equals until edited
+    task, store = root / "tiny.toml", root / "store"
+    shutil.copy(tiny, task)
+    shutil.copytree(finished, store)
     cli = ["-m", "avi_orch.cli"]
-    first = python(*cli, "run", str(task), "--store", str(store), "--name", "r", "--workers", "2")
-    assert first.returncode == 0, first.stderr
     from avi_orch import open_store
 
     before = open_store(store).table("evaluations", run="r")

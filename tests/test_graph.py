@@ -1,5 +1,7 @@
 """The job graph end to end through the real process pool on the 2×2 rooms task with small budgets."""
 
+import shutil
+
 import pandas as pd
 
 from avi_orch import Store, open_store
@@ -50,9 +52,9 @@ def test_tiny_run_through_the_process_pool(tmp_path, tiny_task_text):
     assert plans.loc[plans.on_plan & (plans.iteration == 3), "region"].tolist()[0] == "door(0,0)-(0,1)"
 
 
-def test_rerun_skips_finished_jobs_and_same_seed_gives_same_tables(tmp_path, tiny_task_text):
-    run_tiny(tmp_path / "a", tiny_task_text, "first")
-    run_tiny(tmp_path / "a", tiny_task_text, "first")  # resume of a finished run: nothing runs
+def test_rerun_skips_finished_jobs_and_same_seed_gives_same_tables(tmp_path, tiny_task_text, tiny_reference):
+    shutil.copytree(tiny_reference, tmp_path / "a")  # this task, run by the CLI through a pool of two
+    run_tiny(tmp_path / "a", tiny_task_text, "ref")  # resume of a finished run: nothing runs
     jobs = open_store(tmp_path / "a").table("jobs")
     assert len(jobs) == 3 * 7
     run_tiny(tmp_path / "b", tiny_task_text, "other-name", workers=1)

@@ -121,6 +121,9 @@ class AntFamily(Family):
 
     def parse(self, raw: dict[str, Any]) -> EnvSection:
         env = build(AntEnvConfig, raw.get("env", {}), "env.")
+        if env.push_block_size != 1.0 and env.maze != "AntPush":
+            raise ConfigError(f"env.push_block_size: sets AntPush's block only, and the maze is {env.maze}; "
+                              "remove the line")
         region_spec = check_keys(raw.get("regions", {}), "regions.", {"kind"})
         if region_spec.get("kind", "maze") != "maze":
             raise ConfigError(f"regions.kind: the ant mazes use their own regions (facts §6.2-6.4); "

@@ -6,7 +6,7 @@ import pytest
 
 from avi_orch.envs.ant import MAZES, AntMazeEnv, cell_centres, maze_model, pushed_block
 from avi_orch.families import FAMILIES
-from avi_orch.task import parse_task
+from avi_orch.task import TaskError, parse_task
 
 from ..conftest import JOBS
 
@@ -68,6 +68,9 @@ def test_push_block_size_reaches_the_physics_and_the_key_only_when_set():
     block = family.problem(spec).batch.model.geom("block_geom").size
     np.testing.assert_allclose(block[:2], [3.96, 3.96])
     assert family.gym_env(clear)[1]["push_block_size"] == 0.99
+    fall = (JOBS / "ant_fall.toml").read_text().replace("[env]\n", "[env]\npush_block_size = 0.99\n", 1)
+    with pytest.raises(TaskError, match=r"^env.push_block_size: sets AntPush's block only, and the maze is AntFall"):
+        parse_task(fall)
 
 
 def test_fall_block_drops_into_the_chasm():

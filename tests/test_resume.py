@@ -170,7 +170,7 @@ def test_corrupted_artifacts_are_quarantined_and_rebuilt(tmp_path, reference):
 def test_second_run_on_the_same_run_is_refused(tmp_path):
     store = tmp_path / "s"
     slow = tmp_path / "slow.toml"  # long enough that the second command starts while the first still runs
-    slow.write_text(TINY.read_text().replace("iterations = 60", "iterations = 300"))
+    slow.write_text(TINY.read_text().replace("iterations = 60", "iterations = 150"))
     proc = subprocess.Popen(cli("run", slow, "--store", store, "--name", "r"), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:

@@ -18,43 +18,47 @@ from collections.abc import Callable
 import click
 import mujoco
 
-from avi_orch.envs.ant import MAZES, SCALING, WALL_HEIGHT, build_spec, pushed_block
+from avi_orch.envs.ant import MAZES, build_spec, maze_model, pushed_block
 
 CORNER_WALLS = ("wall_1_3", "wall_3_1", "wall_3_3")  # AntPush's walls that touch the block's corners
 
 
-def shrunk(spec: mujoco.MjSpec) -> None:
-    block = next(g for g in spec.geoms if g.name == "block_geom")
-    block.size = [SCALING / 2 * 0.99, SCALING / 2 * 0.99, WALL_HEIGHT / 2]
-
-
-def without_corner_walls(spec: mujoco.MjSpec) -> None:
+def without_corner_walls() -> mujoco.MjModel:
+    spec = build_spec(MAZES["AntPush"])
     for geom in [g for g in spec.geoms if g.name in CORNER_WALLS]:
         spec.delete(geom)
+    return spec.compile()
 
 
-VARIANTS: dict[str, Callable[[mujoco.MjSpec], None] | None] = {
-    "as built": None, "block 0.99": shrunk, "no corner walls": without_corner_walls}
+VARIANTS: dict[str, Callable[[], mujoco.MjModel]] = {
+    "as built": lambda: maze_model("AntPush"), "block 0.99": lambda: maze_model("AntPush", 0.99),
+    "no corner walls": without_corner_walls}
+
+
+def parse_forces(ctx: click.Context, param: click.Parameter, value: str) -> list[float]:
+    try:
+        forces = [float(f) for f in value.split(",")]
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not a comma-separated list of numbers, e.g. 0.5,1,2") from None
+    if not all(0 <= f < 1e4 for f in forces):  # also refuses nan
+        raise click.BadParameter(f"{value!r}: each force must be a number from 0 to 10000 newtons")
+    return forces
 
 
 @click.command()
-@click.option("--seconds", default=2.0, show_default=True, help="Simulated seconds per push.")
-@click.option("--forces", default="0.1,0.5,1,2,3,5,8", show_default=True, help="Forces in newtons, comma-separated.")
-def main(seconds: float, forces: str) -> None:
-    pushes = [float(f) for f in forces.split(",")]
-    models = {}
-    for name, change in VARIANTS.items():
-        spec = build_spec(MAZES["AntPush"])
-        if change is not None:
-            change(spec)
-        models[name] = spec.compile()
+@click.option("--seconds", default=2.0, show_default=True, type=click.FloatRange(0.02, 600),
+              help="Simulated seconds per push.")
+@click.option("--forces", default="0.1,0.5,1,2,3,5,8", show_default=True, callback=parse_forces,
+              help="Forces in newtons, comma-separated.")
+def main(seconds: float, forces: list[float]) -> None:
+    models = {name: make() for name, make in VARIANTS.items()}
     ant = models["as built"]
     weight = float(ant.body_mass[1:mujoco.mj_name2id(ant, mujoco.mjtObj.mjOBJ_BODY, "block")].sum()) * 9.81
     print(f"AntPush block pushed along x for {seconds:g} s (mujoco {mujoco.__version__}); "
           f"the ant weighs {weight:.2f} N")
     print("| force (N) | " + " | ".join(f"{n}: x-displacement" for n in models) + " |")
     print("|---" * (len(models) + 1) + "|")
-    for f in pushes:
+    for f in forces:
         cells = [f"{pushed_block(m, f, seconds):.3f}" for m in models.values()]
         print(f"| {f:g} | " + " | ".join(cells) + " |")
 

@@ -1,4 +1,4 @@
-"""Where jobs run: a local process pool (spawn start method, safe with torch and MuJoCo; one
+"""Where jobs run: a local process pool (forkserver start method, safe with torch and MuJoCo; one
 BLAS/torch thread per worker) or ``InlineExecutor`` (every job in the calling process), and how the
 coordinator tells which worker ran which job when a worker dies."""
 
@@ -9,6 +9,7 @@ import json
 import multiprocessing as mp
 import multiprocessing.connection
 import os
+import select
 import signal
 import sys
 import threading
@@ -20,32 +21,53 @@ from pathlib import Path
 from typing import Any
 
 from avi_orch.stages import JobResult, JobSpec
+from avi_orch.store.lease import pid_alive
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
                "VECLIB_MAXIMUM_THREADS")
 
 
-def init_worker(parent: int) -> None:
-    """Worker set-up: one BLAS and one torch thread, no SIGINT, and exit when the coordinator dies.
+# Imported once by the pool's fork server, before any thread starts, and inherited by every worker
+# it forks: torch alone costs a spawned worker some 1.5 s of CPU. Third-party modules only: avi_orch
+# and the plug-ins are imported afresh by each worker, so a worker runs the code its job's key hashed.
+PRELOAD = ("numpy", "torch", "pandas", "pyarrow.parquet", "mujoco", "numba", "gymnasium")
 
-    Ctrl-C reaches the whole process group; the coordinator alone decides what
-    stops. A coordinator killed with SIGKILL cannot clean up, so each worker
-    watches its parent and exits on its own instead of living on as an orphan.
+
+def init_worker(coordinator: int, environ: dict[str, str]) -> None:
+    """Worker set-up: the coordinator's environment as it is now, one BLAS and one torch thread, no
+    SIGINT, and exit when the coordinator dies.
+
+    The fork server was started with the environment of the first pool; a later pool's workers get
+    today's (an ``AWS_*`` set since, say). Ctrl-C reaches the whole process group; the coordinator
+    alone decides what stops. A coordinator killed with SIGKILL cannot clean up, so each worker
+    watches it and exits on its own instead of living on as an orphan (the fork server lives as long
+    as its workers do, so watching the parent would not do).
     """
+    os.environ.clear()
+    os.environ.update(environ)
     for var in THREAD_VARS:
         os.environ[var] = "1"
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked since the spawn (_WorkerProcess)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked since the start (_WorkerProcess)
     import torch
 
     torch.set_num_threads(1)
+    threading.Thread(target=_exit_with, args=(coordinator,), daemon=True).start()
 
-    def watch() -> None:
-        while os.getppid() == parent:
+
+def _exit_with(pid: int) -> None:
+    """End this process when process ``pid`` ends: a pidfd turns readable when it exits, zombie or not;
+    where there is none, poll."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        os._exit(1)
+    except (AttributeError, OSError):  # no pidfd_open (not Linux, or a kernel before 5.3)
+        while pid_alive(pid):
             time.sleep(0.5)
         os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
+    select.select([fd], [], [])
+    os._exit(1)
 
 
 class InlineExecutor(Executor):
@@ -69,11 +91,12 @@ class InlineExecutor(Executor):
         return future
 
 
-class _WorkerProcess(mp.context.SpawnProcess):
-    """A spawned worker that starts with SIGINT blocked: a Ctrl-C that reached a worker still importing
-    printed a stray traceback. The signal mask survives fork and exec, so the child cannot see SIGINT
-    until ``init_worker`` ignores it and unblocks it (a pending one is then discarded). Blocking, not
-    ignoring, in the coordinator: a Ctrl-C during the spawn stays pending there and is handled after."""
+class _WorkerProcess(mp.context.ForkServerProcess):
+    """A worker that starts with SIGINT blocked: a Ctrl-C that reached a worker still importing printed
+    a stray traceback. The fork server is started by the first ``start``, inside this block, and the
+    signal mask survives fork and exec, so no worker can see SIGINT until ``init_worker`` ignores it
+    and unblocks it (a pending one is then discarded). Blocking, not ignoring, in the coordinator: a
+    Ctrl-C during the start stays pending there and is handled after."""
 
     def start(self) -> None:
         previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
@@ -86,10 +109,10 @@ class _WorkerProcess(mp.context.SpawnProcess):
 
 @contextlib.contextmanager
 def _main_hidden() -> Iterator[None]:
-    """Hide the coordinator's ``__main__`` while a worker is spawned. Spawn would import it again in
-    the worker (as ``__mp_main__``), which runs a script's top level again, and a script that calls
-    ``avi_orch.run`` without an ``if __name__ == "__main__"`` guard would start a pool in every worker.
-    Workers run avi_orch's jobs, whose functions and plug-ins they import by module name."""
+    """Hide the coordinator's ``__main__`` while a worker is started. The worker would import it again
+    (as ``__mp_main__``), which runs a script's top level again, and a script that calls
+    ``avi_orch.run`` without an ``if __name__ == "__main__"`` guard would start a pool in every
+    worker. Workers run avi_orch's jobs, whose functions and plug-ins they import by module name."""
     main = sys.modules.get("__main__")
     if main is None:
         yield
@@ -104,16 +127,18 @@ def _main_hidden() -> Iterator[None]:
         main.__dict__.update(saved)
 
 
-class _SpawnContext(mp.context.SpawnContext):
+class _ForkServerContext(mp.context.ForkServerContext):
     Process = _WorkerProcess
 
 
 def process_pool(workers: int) -> ProcessPoolExecutor:
-    # Children inherit the environment at spawn, before they import numpy.
+    # The fork server inherits the environment when it starts, before it imports numpy and torch.
     for var in THREAD_VARS:
         os.environ[var] = "1"
-    return ProcessPoolExecutor(max_workers=workers, mp_context=_SpawnContext(), initializer=init_worker,
-                               initargs=(os.getpid(),))
+    context = _ForkServerContext()
+    context.set_forkserver_preload(list(PRELOAD))
+    return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker,
+                               initargs=(os.getpid(), dict(os.environ)))
 
 
 def terminate_workers(executor: Executor | None) -> None:

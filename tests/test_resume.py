@@ -55,8 +55,10 @@ def job_files(store, run, kind=""):
 
 
 def children(pid):
+    """Every descendant of ``pid``: the pool's fork server, the resource tracker and the workers."""
     out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True)
-    return [int(p) for p in out.stdout.split()]
+    direct = [int(p) for p in out.stdout.split()]
+    return direct + [grandchild for child in direct for grandchild in children(child)]
 
 
 def alive(pid):

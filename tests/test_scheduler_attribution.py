@@ -39,16 +39,20 @@ def _alive(pid: int) -> bool:
 
 
 def pool_workers(coordinator: int) -> list[int]:
-    """The coordinator's pool workers (not multiprocessing's resource tracker)."""
-    out = subprocess.run(["pgrep", "-P", str(coordinator)], capture_output=True, text=True).stdout.split()
+    """The coordinator's pool workers: the children of its fork server (not the resource tracker)."""
     found = []
-    for pid in map(int, out):
+    for server in map(int, pgrep("-P", coordinator)):
         try:
-            if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes() and _alive(pid):
-                found.append(pid)
+            if b"multiprocessing.forkserver" not in Path(f"/proc/{server}/cmdline").read_bytes():
+                continue
         except FileNotFoundError:
-            pass
+            continue
+        found += [pid for pid in map(int, pgrep("-P", server)) if _alive(pid)]
     return found
+
+
+def pgrep(*args: object) -> list[str]:
+    return subprocess.run(["pgrep", *map(str, args)], capture_output=True, text=True).stdout.split()
 
 
 def logged(store: Path, status: str) -> int:

@@ -37,7 +37,7 @@ def process_space() -> str:
         return socket.gethostname()
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -87,7 +87,7 @@ class CoordinatorLease:
     def _stale(self, held: dict[str, Any]) -> bool:
         if not held or not isinstance(held.get("renewed"), (int, float)):
             return True
-        if held.get("space") == process_space() and isinstance(held.get("pid"), int) and not _alive(held["pid"]):
+        if held.get("space") == process_space() and isinstance(held.get("pid"), int) and not pid_alive(held["pid"]):
             return True  # its process is gone: no need to wait for the lease to age
         return time.time() - held["renewed"] > self.ttl
 

@@ -166,11 +166,12 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
     with run_lock(store, run):
         offset = prepare_run(store, task, run, req.force, origin)
         what = (f"transfer from {req.options_from} with {task.algorithm}" if req.options_from
-                else f"{task.algorithm}, {task.avi.rounds} rounds")
+                else f"{task.algorithm}, {task.avi.rounds} round{'s' * (task.avi.rounds != 1)}")
         n_options = 1 if task.algorithm in WHOLE_TASK else sum(map(len, task.edges))
+        where = (f"dask {req.dask} workers" if req.dask else
+                 f"{n_workers} worker{'s' * (n_workers != 1)}" if n_workers else "inline (no pool)")
         echo(f"run {run}: task {task.name}, seed {task.seed}, {n_options} option{'s' * (n_options != 1)} "
-             f"({task.learner_kind}), {what}, {('dask ' + req.dask) if req.dask else (n_workers or 'inline')} "
-             f"workers, store {store.location}" + (" (resuming)" if offset else ""))
+             f"({task.learner_kind}), {what}, {where}, store {store.location}" + (" (resuming)" if offset else ""))
         if req.dask and (link := getattr(factory(), "dashboard", "")):
             echo(f"Dask dashboard: {link}")
         # the counter runs over a round's train jobs only (a batch also holds the evaluation, and a

@@ -205,7 +205,8 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
     cli_store(store_path, create=True).close()  # one line for a file, a link or a foreign folder as --store
     n_workers = default_workers() if workers is None else workers
     executor = process_pool(n_workers)
-    click.echo(f"sweep: {len(tasks)} runs of {base.name} on {n_workers} workers, store {store_path}")
+    click.echo(f"sweep: {len(tasks)} runs of {base.name} on {n_workers} worker{'s' * (n_workers != 1)}, "
+               f"store {store_path}")
     try:
         status = run_sweep(tasks, store_path, executor, click.echo, catalog_dir())
     except KeyboardInterrupt:

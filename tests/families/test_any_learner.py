@@ -58,7 +58,8 @@ def test_td3_options_on_nine_rooms(td3_rooms):
     training = store.table("training", run="r")
     assert set(training.edge) == set(train.edge) and {"episode", "return", "success", "critic_loss"} <= set(training)
     last = training.groupby("edge").steps.max()
-    assert (last == train.set_index("edge").samples).all()  # the table accounts for every counted step
+    counted = train.set_index("edge").samples  # in the order the jobs ended
+    assert counted.index.is_unique and last.to_dict() == counted.to_dict()  # the table accounts for every counted step
 
 
 def test_ars_options_on_antmaze(ars_ant):

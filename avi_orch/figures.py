@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.patches import FancyArrowPatch, Rectangle
 
+from avi_orch.progress import counted
 from avi_orch.store import Store
 from avi_orch.tables import table
 
@@ -27,10 +28,6 @@ X_LABELS = {"samples": "environment samples (steps)", "minutes": "wall time (min
 Y_COLUMNS = {"success": ("success_rate", "success rate"), "return": ("discounted_return", "discounted return")}
 BANDS = {"std": ("mean", 1.0), "paper": ("max", 0.5)}  # x over runs, band half-width in stds
 
-
-
-def runs(n: int) -> str:
-    return f"{n} run{'' if n == 1 else 's'}"
 
 def evaluations(store: Store, runs: list[str]) -> pd.DataFrame:
     """The evaluations table of ``runs`` with each run's ``task`` (name): what the curves are drawn from."""
@@ -92,7 +89,7 @@ def draw_curves(data: pd.DataFrame, out: str | Path, x: str = "samples", y: str 
     """Draw ``curves_of``'s points to ``out``: one line per task with its band; returns ``data``."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for task, d in data.groupby("task", sort=False):
-        line, = ax.plot(d.x, d.y_mean, marker="o", markersize=3, label=f"{task} ({runs(d.n_runs.max())})")
+        line, = ax.plot(d.x, d.y_mean, marker="o", markersize=3, label=f"{task} ({counted(d.n_runs.max(), 'run')})")
         low, high = d.y_mean - d.band, d.y_mean + d.band
         if y == "success":  # a probability: keep the band inside [0, 1]
             low, high = low.clip(0, 1), high.clip(0, 1)
@@ -157,8 +154,8 @@ def plot_transfer(store: Store, learning_runs: list[str], transfer_runs: list[st
 def draw_transfer(data: pd.DataFrame, out: str | Path, n_learning: int, n_transfer: int) -> pd.DataFrame:
     """Draw ``transfer_of``'s points to ``out`` (the runs' counts label the curves); returns ``data``."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    labels = {"learning": f"A-AVI from scratch ({runs(n_learning)})",
-              "transfer": f"R-AVI with reused options ({runs(n_transfer)})"}
+    labels = {"learning": f"A-AVI from scratch ({counted(n_learning, 'run')})",
+              "transfer": f"R-AVI with reused options ({counted(n_transfer, 'run')})"}
     for curve, d in data.groupby("curve", sort=False):
         line, = ax.plot(d.x, d.y_mean, marker="o", markersize=3, label=labels[curve],
                         drawstyle="steps-post" if curve == "transfer" else "default")

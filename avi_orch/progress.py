@@ -16,6 +16,11 @@ from typing import Any
 
 from tqdm import tqdm
 
+
+def counted(n: int, noun: str) -> str:
+    """``1 worker``, ``2 workers``: a count and its noun, plural unless it is one."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
 Echo = Callable[[str], None]
 log = logging.getLogger("avi_orch")
 

@@ -25,7 +25,7 @@ from avi_orch.dask_executor import connect_dask
 from avi_orch.executors import InlineExecutor, default_workers, process_pool
 from avi_orch.graph import AAVI, expected_jobs, option_name
 from avi_orch.learners import LEARNERS
-from avi_orch.progress import describe, progress_printer
+from avi_orch.progress import counted, describe, progress_printer
 from avi_orch.regions import reachable
 from avi_orch.scheduler import JobFailed, Scheduler
 from avi_orch.stages import STAGES
@@ -166,11 +166,11 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
     with run_lock(store, run):
         offset = prepare_run(store, task, run, req.force, origin)
         what = (f"transfer from {req.options_from} with {task.algorithm}" if req.options_from
-                else f"{task.algorithm}, {task.avi.rounds} round{'s' * (task.avi.rounds != 1)}")
+                else f"{task.algorithm}, {counted(task.avi.rounds, 'round')}")
         n_options = 1 if task.algorithm in WHOLE_TASK else sum(map(len, task.edges))
         where = (f"dask {req.dask} workers" if req.dask else
-                 f"{n_workers} worker{'s' * (n_workers != 1)}" if n_workers else "inline (no pool)")
-        echo(f"run {run}: task {task.name}, seed {task.seed}, {n_options} option{'s' * (n_options != 1)} "
+                 counted(n_workers, "worker") if n_workers else "inline (no pool)")
+        echo(f"run {run}: task {task.name}, seed {task.seed}, {counted(n_options, 'option')} "
              f"({task.learner_kind}), {what}, {where}, store {store.location}" + (" (resuming)" if offset else ""))
         if req.dask and (link := getattr(factory(), "dashboard", "")):
             echo(f"Dask dashboard: {link}")

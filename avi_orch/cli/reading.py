@@ -15,6 +15,7 @@ from avi_orch.cli.common import (
     store_option,
 )
 from avi_orch.config import check_number
+from avi_orch.progress import counted
 from avi_orch.reports import TABLE_LIMIT, format_table
 from avi_orch.runs import RunError
 from avi_orch.store import StoreError
@@ -152,7 +153,7 @@ def video(run_name: str, store_path: str, round_: int | None, episodes: int, see
         fail(str(exc), exit_code(exc))
     except OSError as exc:
         fail(f"-o {output}: cannot write the video ({exc.strerror})")
-    click.echo(f"wrote {output}: round {policy.round}, {episodes} episode{'s' * (episodes != 1)}, "
+    click.echo(f"wrote {output}: round {policy.round}, {counted(episodes, 'episode')}, "
                f"{len(frames)} frames, goal reached in {reached}; plan {' -> '.join(policy.path)}")
 
 

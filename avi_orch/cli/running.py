@@ -24,6 +24,7 @@ from avi_orch.cli.common import (
 )
 from avi_orch.config import INT64_MAX, check_name, check_number
 from avi_orch.executors import default_workers, process_pool, terminate_workers
+from avi_orch.progress import counted
 from avi_orch.reports import format_table
 from avi_orch.runs import (
     RunError,
@@ -205,7 +206,7 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
     cli_store(store_path, create=True).close()  # one line for a file, a link or a foreign folder as --store
     n_workers = default_workers() if workers is None else workers
     executor = process_pool(n_workers)
-    click.echo(f"sweep: {len(tasks)} runs of {base.name} on {n_workers} worker{'s' * (n_workers != 1)}, "
+    click.echo(f"sweep: {len(tasks)} runs of {base.name} on {counted(n_workers, 'worker')}, "
                f"store {store_path}")
     try:
         status = run_sweep(tasks, store_path, executor, click.echo, catalog_dir())

@@ -387,9 +387,15 @@ class Scheduler:
         an attempt to the job that ran in the dead worker only, known by the pid it reported (``tracked``);
         the others are interrupted and requeued without using one. When the dead worker ran no job that
         said so (it died between jobs, or before the job began), none is charged: never a wrong one."""
-        processes = dict(getattr(self.executor, "_processes", None) or {})  # pid -> process; shutdown drops it
-        deaths = self._deaths.dead if self._deaths is not None and self._deaths.pool is self.executor else None
-        self._stop_pool()  # joins the pool's thread, which fails the futures one by one: now all are settled
+        pool = self.executor
+        processes = dict(getattr(pool, "_processes", None) or {})  # pid -> process; shutdown drops it
+        # Join the pool's thread before reading anything: it fails the futures one by one (their callbacks
+        # record the dead workers) and then ends and reaps the rest. A fork-server worker's exit status is
+        # read from a pipe once, so a second thread polling it meanwhile reads EOF, "exit status 255".
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+        deaths = self._deaths.dead if self._deaths is not None and self._deaths.pool is pool else None
+        self._stop_pool()
         broken = {f: futures.pop(f) for f in list(futures) if not f.done() or broke(f)}
         if deaths is None:  # no callback saw the break: the workers the pool did not end itself (SIGTERM)
             deaths = {pid for pid, proc in processes.items() if proc.exitcode not in (None, -signal.SIGTERM)}

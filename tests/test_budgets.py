@@ -96,18 +96,15 @@ def test_a_task_scope_stop_rule_asks_each_plan_option_for_its_share_of_the_targe
 
 
 @pytest.mark.fault
-def test_adaptive_run_spends_fewer_samples_and_resumes_identically(tmp_path):
+def test_adaptive_run_spends_fewer_samples_and_resumes_identically(tmp_path, tiny_reference):
     task = tmp_path / "adaptive.toml"
     task.write_text(ADAPTIVE)
-    faithful = tmp_path / "faithful.toml"
-    faithful.write_text(ADAPTIVE.replace("stop_success = 0.8\n", ""))
     ref = run_cli("run", task, "--store", tmp_path / "ref", "--name", "a")
     assert ref.returncode == 0, ref.stderr
-    full = run_cli("run", faithful, "--store", tmp_path / "ref", "--name", "f")
-    assert full.returncode == 0, full.stderr
     store = open_store(tmp_path / "ref")
-    adaptive_ev, faithful_ev = store.table("evaluations", run="a"), store.table("evaluations", run="f")
-    assert adaptive_ev.samples.iloc[-1] < faithful_ev.samples.iloc[-1]
+    # the faithful rule: the session's tiny run, the same task without stop_success, 3 rounds
+    adaptive_ev, faithful_ev = store.table("evaluations", run="a"), open_store(tiny_reference).table("evaluations")
+    assert len(faithful_ev) == 3 and adaptive_ev.samples.iloc[2] < faithful_ev.samples.iloc[2]
     trained = store.table("jobs", run="a").query("kind == 'train'")
     assert len(trained) == 3 * 4
 

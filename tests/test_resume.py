@@ -14,6 +14,7 @@ import pytest
 from avi_orch import open_store
 from avi_orch.stages import STAGES, JobSpec
 from avi_orch.store import read_payload
+from avi_orch.store.health import lock_held
 
 from .conftest import TINY, cli, run_cli
 
@@ -171,19 +172,22 @@ def test_corrupted_artifacts_are_quarantined_and_rebuilt(tmp_path, reference):
 
 def test_second_run_on_the_same_run_is_refused(tmp_path):
     store = tmp_path / "s"
-    slow = tmp_path / "slow.toml"  # long enough that the second command starts while the first still runs
-    slow.write_text(TINY.read_text().replace("iterations = 60", "iterations = 150"))
+    slow = tmp_path / "slow.toml"  # far longer than the test: it is stopped once the others are done
+    slow.write_text(TINY.read_text().replace("iterations = 60", "iterations = 5000"))
     proc = subprocess.Popen(cli("run", slow, "--store", store, "--name", "r"), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         wait_for(lambda: (store / "runs" / "r" / "lock").exists(), proc)
         second = run_cli("run", slow, "--store", store, "--name", "r")
         assert second.returncode == 2 and "already running" in second.stderr
-        other = run_cli("run", TINY, "--store", store, "--name", "other-run")  # another run in the same store
-        assert other.returncode == 0, other.stderr
+        other = run_cli("run", TINY, "--store", store, "--name", "other-run", "--set", "avi.rounds=1")
+        assert other.returncode == 0, other.stderr  # another run in the same store is not held up
+        assert proc.poll() is None and lock_held(store / "runs" / "r" / "lock")  # the first runs on, locked
     finally:
-        proc.wait(timeout=300)
-    assert proc.returncode == 0
+        proc.send_signal(signal.SIGTERM)  # stopped as on Ctrl-C
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert not lock_held(store / "runs" / "r" / "lock")
 
 
 def test_ctrl_c_stops_gracefully_and_leaves_no_children(tmp_path):

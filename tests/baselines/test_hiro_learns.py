@@ -3,7 +3,6 @@ evaluation) a few thousand steps bring the deterministic two-level policy clearl
 than the untrained one."""
 
 import numpy as np
-import pytest
 import torch
 
 from avi_orch.baselines.flat import flat_task
@@ -60,10 +59,11 @@ def final_distances(agent: Agent, starts: np.ndarray) -> np.ndarray:
     return np.linalg.norm(s - agent.task_goal, axis=1)
 
 
-@pytest.mark.parametrize("engine", ["torch", "compiled"])
-def test_hiro_gets_closer_to_the_goal_in_an_open_room(engine: str) -> None:
+def test_hiro_gets_closer_to_the_goal_in_an_open_room() -> None:
+    # the compiled engine, the faster one; it takes the torch engine's steps on the same minibatches
+    # (tests/learners/test_td3_kernels.py), so the default engine learns alike
     torch.set_num_threads(1)
-    task = flat_task(parse_task(OPEN_ROOM + f'engine = "{engine}"\n'))
+    task = flat_task(parse_task(OPEN_ROOM + 'engine = "compiled"\n'))
     problem = FAMILIES.get("rooms").problem(task.problem())
     agent = Agent(problem, task.learner, 0)
     rng = np.random.default_rng(0)

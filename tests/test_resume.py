@@ -177,7 +177,7 @@ def test_second_run_on_the_same_run_is_refused(tmp_path):
     proc = subprocess.Popen(cli("run", slow, "--store", store, "--name", "r"), stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        wait_for(lambda: (store / "runs" / "r" / "lock").exists(), proc)
+        wait_for(lambda: lock_held(store / "runs" / "r" / "lock"), proc)
         second = run_cli("run", slow, "--store", store, "--name", "r")
         assert second.returncode == 2 and "already running" in second.stderr
         other = run_cli("run", TINY, "--store", store, "--name", "other-run", "--set", "avi.rounds=1")

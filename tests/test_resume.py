@@ -50,6 +50,14 @@ def wait_for(predicate, proc, timeout=120):
         time.sleep(0.02)
 
 
+def stop(proc: subprocess.Popen) -> str:
+    """Stop a run as on Ctrl-C (SIGTERM; exit status 130); its stderr."""
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    return err
+
+
 def job_files(store, run, kind=""):
     return list((Path(store) / "runs" / run / "jobs").glob(f"*-{kind}*.parquet")) if kind else \
         list((Path(store) / "runs" / run / "jobs").glob("*.parquet"))
@@ -183,10 +191,11 @@ def test_second_run_on_the_same_run_is_refused(tmp_path):
         other = run_cli("run", TINY, "--store", store, "--name", "other-run", "--set", "avi.rounds=1")
         assert other.returncode == 0, other.stderr  # another run in the same store is not held up
         assert proc.poll() is None and lock_held(store / "runs" / "r" / "lock")  # the first runs on, locked
+        stop(proc)
     finally:
-        proc.send_signal(signal.SIGTERM)  # stopped as on Ctrl-C
-        _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
     assert not lock_held(store / "runs" / "r" / "lock")
 
 

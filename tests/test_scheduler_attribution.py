@@ -14,7 +14,7 @@ import pytest
 from avi_orch import open_store
 
 from .test_hostile_input import slow_task
-from .test_resume import cli, job_files, wait_for
+from .test_resume import cli, job_files, stop, wait_for
 
 ITERATIONS = 1500  # a train job lasts seconds: long enough to catch two in flight, or one alone
 
@@ -75,13 +75,6 @@ def coordinator(tmp_path):
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)  # the CLI stops as on Ctrl-C: its workers go too
             proc.communicate(timeout=60)
-
-
-def stop(proc: subprocess.Popen) -> str:
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    return err
 
 
 @pytest.mark.fault

@@ -8,6 +8,7 @@ import contextlib
 import json
 import multiprocessing as mp
 import multiprocessing.connection
+import multiprocessing.forkserver
 import os
 import select
 import signal
@@ -102,9 +103,29 @@ class _WorkerProcess(mp.context.ForkServerProcess):
         previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             with _main_hidden():
-                super().start()
+                try:
+                    super().start()
+                except (ConnectionRefusedError, FileNotFoundError):
+                    # The fork server died (killed, or out of memory) but was not yet a zombie when
+                    # ``ensure_running`` looked, so it was taken for alive; once it is, it is restarted.
+                    _await_fork_server_exit()
+                    super().start()
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def _await_fork_server_exit(timeout: float = 10.0) -> None:
+    """Wait until the fork server has exited, without reaping it: ``ensure_running`` reaps it and
+    starts another."""
+    pid = mp.forkserver._forkserver._forkserver_pid
+    deadline = time.monotonic() + timeout
+    while pid is not None and time.monotonic() < deadline:
+        try:
+            if os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None:
+                return
+        except ChildProcessError:  # reaped already
+            return
+        time.sleep(0.05)
 
 
 @contextlib.contextmanager

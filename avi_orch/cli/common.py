@@ -133,7 +133,8 @@ def execute(req: RunRequest, seed: int | None = None, algorithm: str | None = No
         where = exc.filename or req.store.root
         if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
             fail(f"cannot write {where} ({exc.strerror}); check that {req.store.root} is a writable folder")
-        fail(f"the run stopped: {exc.strerror or exc} ({where}); "
+        about = f" ({exc.filename})" if exc.filename else ""  # a socket's error names no file of the store
+        fail(f"the run stopped: {exc.strerror or exc}{about}; "
               f"'avi-orch resume {req.name or 'RUN'} --store {req.store.location}' goes on from there", 1)
     click.echo("")
     if req.task.algorithm == "r-avi":

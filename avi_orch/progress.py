@@ -25,9 +25,29 @@ Echo = Callable[[str], None]
 log = logging.getLogger("avi_orch")
 
 
+LOG_FORMAT = "avi-orch: %(levelname)s: %(message)s"
+
+
+class StderrHandler(logging.StreamHandler):
+    """Writes each record to ``sys.stderr`` as it is then, as ``logging.lastResort`` does: a handler
+    bound to the stream of the first call would write to a closed one once click's test runner, or a
+    notebook, has swapped it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.setFormatter(logging.Formatter(LOG_FORMAT))
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _: Any) -> None:
+        pass
+
+
 def setup_logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING, stream=sys.stderr,
-                        format="avi-orch: %(levelname)s: %(message)s")
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING, handlers=[StderrHandler()])
 
 
 def describe(record: dict[str, Any]) -> str:

@@ -1,7 +1,10 @@
+import logging
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 
@@ -32,8 +35,46 @@ def cli(*args) -> list[str]:
     return [sys.executable, "-m", "avi_orch.cli", *map(str, args)]
 
 
-def run_cli(*args, timeout: float = 300, **kw) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout, **kw)
+# Options whose command needs a process of its own: an S3 store (fsspec caches listings per process)
+# and Dask (a client per process).
+OWN_PROCESS = ("--dask", "--dask-local", "s3://")
+
+
+def run_cli(*args, timeout: float | None = None, **kw) -> subprocess.CompletedProcess[str]:
+    """``avi-orch *args``, as a finished process. In this process (click's runner), which spares each
+    call the interpreter's start and the imports (about 1 s of CPU, most of a one-line error's cost),
+    unless the call needs a process of its own: ``env``, ``cwd`` or a ``timeout`` given, an S3 store or
+    Dask, or ``AVI_ORCH_TEST_SUBPROCESS=1`` (then every call is a real ``avi-orch`` process)."""
+    argv = [str(a) for a in args]
+    if kw or timeout is not None or os.environ.get("AVI_ORCH_TEST_SUBPROCESS") == "1" \
+            or any(a.startswith(OWN_PROCESS) for a in argv):
+        return subprocess.run(cli(*argv), capture_output=True, text=True, timeout=timeout or 300, **kw)
+    return invoke(argv)
+
+
+def invoke(argv: list[str]) -> subprocess.CompletedProcess[str]:
+    """The CLI's ``main`` on ``argv`` in this process, with what a process of its own would give: the
+    log's warnings on stderr, a traceback there if it raised, and the signal handlers as they were."""
+    from click.testing import CliRunner
+
+    from avi_orch.cli import main
+    from avi_orch.progress import StderrHandler
+
+    root, handler = logging.getLogger(), StderrHandler()
+    level, handlers = root.level, {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    root.addHandler(handler)
+    root.setLevel(logging.DEBUG if {"-v", "--verbose"} & set(argv) else logging.WARNING)
+    try:
+        result = CliRunner().invoke(main, argv, prog_name="avi-orch")
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+        for sig, was in handlers.items():
+            signal.signal(sig, was)
+    stderr = result.stderr
+    if result.exc_info is not None and not isinstance(result.exc_info[1], SystemExit):
+        stderr += "".join(traceback.format_exception(*result.exc_info))
+    return subprocess.CompletedProcess(cli(*argv), result.exit_code, result.stdout, stderr)
 
 
 def made_once(factory: pytest.TempPathFactory, name: str, make: Callable[[Path], None]) -> Path:

@@ -13,6 +13,7 @@ and discounted return. A route is the list of rooms entered, "(row,col)" by the 
 from __future__ import annotations
 
 import argparse
+import itertools
 from typing import Any
 
 import numpy as np
@@ -45,7 +46,7 @@ class Recorded:
 def rooms_of(path: list[np.ndarray], partition: float) -> str:
     """The rooms entered along ``path``, in order, each once per visit."""
     cells = [tuple(int(c) for c in np.floor(p / partition)) for p in path]
-    route = [cells[0]] + [c for prev, c in zip(cells, cells[1:]) if c != prev]
+    route = [cells[0]] + [c for prev, c in itertools.pairwise(cells) if c != prev]
     return " ".join(f"({a},{b})" for a, b in route)
 
 

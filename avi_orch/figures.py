@@ -178,18 +178,66 @@ def _save(fig: Any, ax: Any, out: str | Path) -> None:
     plt.close(fig)
 
 
+class Recorded:
+    """A problem that keeps every position it reports, on the numpy engine (the compiled rooms kernel
+    reports none): run one episode at a time, its positions are that episode's path."""
+
+    engine = "numpy"
+
+    def __init__(self, problem: Any) -> None:
+        self.problem, self.path = problem, []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.problem, name)
+
+    def sim_position(self, sim: np.ndarray) -> np.ndarray:
+        pos = self.problem.sim_position(sim)
+        self.path.extend(pos.copy())
+        return pos
+
+
+def whole_task_paths(store: Store, run: str, task: Any, problem: Any, plan: pd.DataFrame, iteration: int,
+                     n: int, seed: int = 0) -> list[np.ndarray]:
+    """``n`` episodes of a whole-task baseline's policy of round ``iteration``, as its evaluate stage runs
+    it: a policy with its own memory (SpectRL's monitor, HIRO's subgoal) through its learner's
+    ``task_rollouts``, flat's one option through the task's. Each is its (steps + 1, 2) positions."""
+    from avi_orch.learners import LEARNERS
+    from avi_orch.stages.common import option_choice
+
+    refs = store.run_refs(run)
+    train = refs[(refs.stage == "train") & (refs["round"] == iteration)]
+    if train.empty:
+        return []
+    state, learner = store.read(train.key.iloc[0]), LEARNERS.get(task.learner_kind)
+    rng = np.random.default_rng(seed)
+    paths = []
+    for start in problem.initial_starts(problem.regions.initial, n, rng):
+        recorded = Recorded(problem)
+        if learner.task_rollouts([state], recorded, start[None], rng) is not None:
+            paths.append(np.array(recorded.path))
+            continue
+        ro = problem.task_rollouts([learner.actor(state, problem)], option_choice(problem, plan), start[None], rng,
+                                   record=True)
+        paths.append(ro.trajectories[: ro.steps[0] + 1, 0])
+    return paths
+
+
 def show_map(store: Store, run: str, out: str | Path, iteration: int | None = None, trajectories: int = 5,
              seed: int = 0) -> dict[str, Any]:
     """The environment (drawn by its family) with regions, edges, the plan (with P̂), sampled
     trajectories of the hierarchical policy and the start states D, for one round of a run."""
     from avi_orch.api import Run, RunError
+    from avi_orch.baselines.flat import flat_task
     from avi_orch.families import FAMILIES
-    from avi_orch.task import parse_task
+    from avi_orch.task import WHOLE_TASK, parse_task
 
     info = store.run_info(run)
     if info is None:
         raise ValueError(f"no run named {run!r}; see 'avi-orch runs'")
     task = parse_task(info["task"], f"{run}/task.toml")
+    whole_task = task.algorithm in WHOLE_TASK
+    if whole_task:  # the task it ran: the initial and the goal region, one edge (baselines.flat)
+        task = flat_task(task)
     refs = store.run_refs(run)
     plans = table(store, "plans", run=run)
     if plans.empty:
@@ -233,9 +281,10 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
         chosen = by_region.loc[names[q], "target"] if len(out_edges) else ""
         if chosen and bool(by_region.loc[names[q], "on_plan"]):
             t = names.index(chosen)
-            row = adp[(adp.source == names[q]) & (adp.target == chosen) & (adp.successor == chosen)]
+            row = adp[(adp.source == names[q]) & (adp.target == chosen) & (adp.successor == chosen)] if len(adp) \
+                else adp  # a whole-task run has no ADP
             col = "probability" if "probability" in row and row["probability"].notna().any() else "p_low"
-            label = f"P̂ {row[col].iloc[0]:.2f}" if len(row) else "P̂ 0"
+            label = f"P̂ {row[col].iloc[0]:.2f}" if len(row) else "" if whole_task else "P̂ 0"
             if col == "p_low" and len(row):
                 label = f"P̂ [{row.p_low.iloc[0]:.2f}, {row.p_up.iloc[0]:.2f}]"
             ax.add_patch(FancyArrowPatch(centres[q], centres[t], arrowstyle="-|>", mutation_scale=14,
@@ -244,20 +293,23 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
             ax.text(mid[0], mid[1], label, fontsize=7, color="tab:orange", ha="center",
                     bbox={"facecolor": "white", "alpha": 0.8, "pad": 0.5, "lw": 0})
             plan_edges.append((names[q], chosen, label))
-    drawn = 0
-    try:
-        policy = Run(store, run).policy(iteration) if trajectories else None
-    except RunError:  # a round whose options are not all trained yet: the map without trajectories
-        policy = None
-    if policy is not None:
-        rng = np.random.default_rng(seed)
-        starts = problem.initial_starts(problem.regions.initial, trajectories, rng)
-        ro = problem.task_rollouts(policy.actors, policy.choice, starts, rng, record=True)
-        for k in range(trajectories):
-            path = ro.trajectories[: ro.steps[k] + 1, k]
-            ax.plot(path[:, 0], path[:, 1], lw=0.9, color="tab:cyan", alpha=0.9,
-                    label="hierarchical policy" if k == 0 else None)
-            drawn += 1
+    paths: list[np.ndarray] = []
+    if trajectories and whole_task:
+        paths = whole_task_paths(store, run, task, problem, plan, iteration, trajectories, seed)
+    elif trajectories:
+        try:
+            policy = Run(store, run).policy(iteration)
+        except RunError:  # a round whose options are not all trained yet: the map without trajectories
+            policy = None
+        if policy is not None:
+            rng = np.random.default_rng(seed)
+            starts = problem.initial_starts(problem.regions.initial, trajectories, rng)
+            ro = problem.task_rollouts(policy.actors, policy.choice, starts, rng, record=True)
+            paths = [ro.trajectories[: ro.steps[k] + 1, k] for k in range(trajectories)]
+    for k, path in enumerate(paths):
+        ax.plot(path[:, 0], path[:, 1], lw=0.9, color="tab:cyan", alpha=0.9,
+                label=(f"{task.algorithm} policy" if whole_task else "hierarchical policy") if k == 0 else None)
+    drawn = len(paths)
     ev = table(store, "evaluations", run=run)
     ev = ev[ev.iteration == iteration]
     success = f", success {ev.success_rate.iloc[0]:.2f}" if len(ev) else ""
@@ -267,7 +319,8 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
     ax.set_xlabel("s0")
     ax.set_ylabel("s1")
     ax.set_title(f"{task.name}, round {iteration}{success}\n"
-                 "green: initial, red: goal, orange: plan (P̂: estimated discounted transition)", fontsize=10)
+                 + ("green: initial, red: goal, orange: the task's one edge" if whole_task else
+                    "green: initial, red: goal, orange: plan (P̂: estimated discounted transition)"), fontsize=10)
     handles, _ = ax.get_legend_handles_labels()
     if handles:
         ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
@@ -275,4 +328,4 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return {"iteration": iteration, "plan_edges": plan_edges, "distribution_points": n_points,
-            "trajectories": drawn}
+            "trajectories": drawn, "paths": paths}

@@ -21,26 +21,9 @@ import pandas as pd
 
 from avi_orch import open_store
 from avi_orch.families import FAMILIES
+from avi_orch.figures import Recorded
 from avi_orch.learners import LEARNERS
 from avi_orch.task import parse_task
-
-
-class Recorded:
-    """A rooms problem on the numpy engine that keeps every position it reports (one episode at a time,
-    so the positions are that episode's path)."""
-
-    engine = "numpy"
-
-    def __init__(self, problem: Any) -> None:
-        self.problem, self.path = problem, []
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.problem, name)
-
-    def sim_position(self, sim: np.ndarray) -> np.ndarray:
-        pos = self.problem.sim_position(sim)
-        self.path.extend(pos.copy())
-        return pos
 
 
 def rooms_of(path: list[np.ndarray], partition: float) -> str:

@@ -7,8 +7,11 @@ import pytest
 from click.testing import CliRunner
 
 from avi_orch import open_store
+from avi_orch.baselines.flat import flat_task
 from avi_orch.cli import main
+from avi_orch.families import FAMILIES
 from avi_orch.figures import draw_runs, plot_curves, plot_transfer, show_map
+from avi_orch.task import parse_task
 
 from .conftest import JOBS
 
@@ -143,3 +146,20 @@ def test_draw_runs_draws_each_run_to_its_own_last_round(tmp_path):
     assert (tmp_path / "runs.png").stat().st_size > 0
     assert data.groupby("run").iteration.max().to_dict() == {"a": 3, "b": 2}  # nothing cut to the shortest run
     assert data.x.tolist() == [1.0, 2.0, 3.0, 1.0, 2.0] and data.y.tolist() == [0.0, 0.5, 0.9, 0.1, 0.8]
+
+
+def assert_whole_task_map(store_path, run, out, n=3):
+    """``show`` of a whole-task baseline's run: the map of the task it ran (the initial and the goal
+    region, one edge, no P̂) with ``n`` episodes of its policy, each a path from the initial region
+    moving at most one action per step."""
+    store = open_store(store_path)
+    drawn = show_map(store, run, out, trajectories=n)
+    assert not_blank(out) and drawn["trajectories"] == n == len(drawn["paths"])
+    task = flat_task(parse_task(store.run_info(run)["task"]))
+    problem = FAMILIES.get(task.family).problem(task.problem())
+    assert [e[:2] for e in drawn["plan_edges"]] == [tuple(problem.regions.names)] and drawn["plan_edges"][0][2] == ""
+    initial, limit = problem.regions.regions[problem.regions.initial], np.linalg.norm(problem.action_scale) + 1e-9
+    for path in drawn["paths"]:
+        assert 2 <= len(path) <= task.horizon + 2
+        assert np.all(path[0] >= initial.low) and np.all(path[0] <= initial.high)
+        assert np.linalg.norm(np.diff(path, axis=0), axis=1).max() <= limit

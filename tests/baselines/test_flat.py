@@ -11,6 +11,7 @@ from avi_orch.families import FAMILIES
 from avi_orch.task import load_task, parse_task
 
 from ..conftest import JOBS
+from ..test_figures import assert_whole_task_map
 from ..test_resume import killed_and_resumed, run_cli
 
 FLAT_COLS = ["iteration", "samples", "success_rate", "discounted_return", "plan"]
@@ -128,3 +129,7 @@ def test_flat_runs_on_the_ant_through_the_pool(tmp_path):
     np.testing.assert_array_equal(ev.samples.to_numpy(), per_round)  # samples = TD3's counted steps only
     assert (per_round[0] >= 300) and (np.diff(per_round) >= 300).all()  # whole episodes: at least the budget
     assert set(store.table("jobs", run="r").kind) == {"train", "plan", "evaluate"}
+
+
+def test_show_draws_the_flat_policy_on_the_task_it_ran(flat_reference, tmp_path):
+    assert_whole_task_map(flat_reference, "ref", tmp_path / "map.png")

@@ -13,6 +13,7 @@ from avi_orch.families import FAMILIES
 from avi_orch.task import load_task, parse_task
 
 from ..conftest import JOBS, derived_task
+from ..test_figures import assert_whole_task_map
 from ..test_resume import assert_equal_tables, killed_and_resumed, run_cli, run_tables
 
 TINY = JOBS / "four_rooms_hiro_tiny.toml"
@@ -124,3 +125,7 @@ def test_hiro_runs_on_the_ant_through_the_pool_and_resumes(tmp_path):
     assert np.isfinite(training.critic_loss.iloc[-2:]).all() and (training.distance > 0).all()
     killed_and_resumed(path, tmp_path / "s", "r", "--checkpoint-steps", "50", train_jobs=1)
     assert_equal_tables(tmp_path / "s", "r", tmp_path / "ref", "ref", ["evaluations", "training"])
+
+
+def test_show_draws_the_hiro_policy_on_the_task_it_ran(reference, tmp_path):
+    assert_whole_task_map(reference, "ref", tmp_path / "map.png")

@@ -267,6 +267,14 @@ def check_figure(folder: Path, fig: Any) -> None:
         if fig.get(field, default) not in allowed:
             names = ", ".join(repr(a) for a in allowed if a is not None)
             raise ValueError(f"{where}: {field} {fig[field]!r} is not one of {names}")
+    others = fig.get("with", [])
+    if not isinstance(others, list) or not all(isinstance(o, str) and o and "/" not in o and "\\" not in o
+                                               and not o.startswith(".") for o in others):
+        raise ValueError(f"{where}: with must be a list of the names of experiment folders beside {folder.name}")
+    for other in others:
+        if not (folder.parent / other / "evaluations.csv").is_file():
+            raise ValueError(f"{where}: with {other!r}: no experiment there ({folder.parent / other} has no "
+                             "evaluations.csv)")
 
 
 def redraw(folder: str | Path, out: str | Path) -> tuple[list[Path], pd.DataFrame]:
@@ -274,7 +282,9 @@ def redraw(folder: str | Path, out: str | Path) -> tuple[list[Path], pd.DataFram
     summary table. A figure is ``{"file", "x": samples|minutes, "y": success|return, "bands"}`` (the
     mean over seeds), ``{"file", "kind": "runs", "x", "y"}`` (one line per run) or ``{"file", "kind":
     "transfer"}`` (learning runs against transfer runs); ``{experiment}`` in a file name is the
-    experiment's name."""
+    experiment's name. A curve figure's ``"with": [EXPERIMENT, ...]`` draws the curves of those
+    experiments (folders beside this one) in it too, e.g. the baselines beside A-AVI; the summary
+    table is this experiment's own."""
     from avi_orch.figures import draw_runs, draw_transfer, plot_curves_of, transfer_of
 
     folder, out = Path(folder), Path(out)
@@ -293,9 +303,12 @@ def redraw(folder: str | Path, out: str | Path) -> tuple[list[Path], pd.DataFram
             transfer = ev.task.str.endswith("(R-AVI, reused options)")
             learning, moved = ev[~transfer], ev[transfer]
             draw_transfer(transfer_of(learning, moved, bands), png, learning.run.nunique(), moved.run.nunique())
-        elif fig.get("kind") == "runs":
-            draw_runs(ev, png, fig.get("x", "samples"), fig.get("y", "success"))
         else:
-            plot_curves_of(ev, png, fig.get("x", "samples"), fig.get("y", "success"), bands)
+            drawn = pd.concat([ev] + [labelled(read_experiment(folder.parent / o)) for o in fig.get("with", [])],
+                              ignore_index=True)
+            if fig.get("kind") == "runs":
+                draw_runs(drawn, png, fig.get("x", "samples"), fig.get("y", "success"))
+            else:
+                plot_curves_of(drawn, png, fig.get("x", "samples"), fig.get("y", "success"), bands)
         written.append(png)
     return written, summary(ev)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from click.testing import CliRunner
 from avi_orch import open_store
 from avi_orch.cli import main
 from avi_orch.figures import curve_data, curves_of
-from avi_orch.results_data import check_figure, export, labelled, read_experiment, select_runs
+from avi_orch.results_data import check_figure, export, labelled, read_experiment, redraw, select_runs
 
 from .conftest import JOBS
 
@@ -153,3 +154,22 @@ def test_a_figure_redraw_cannot_draw_is_one_line_naming_the_field(tmp_path: Path
     with pytest.raises(ValueError, match=f"figure 'f.png': {field} '{value}' is not one of"):
         check_figure(tmp_path, {"file": "f.png", field: value})
     check_figure(tmp_path, {"file": "f.png", "kind": "runs", "x": "minutes", "y": "return"})  # a good one passes
+
+
+def test_a_figure_with_other_experiments_draws_their_curves_beside_its_own(tiny_store: Path, tmp_path: Path) -> None:
+    store = open_store(tiny_store, readonly=True)
+    data = tmp_path / "data"
+    export(store, RUNS[:1], data / "mine")
+    export(store, RUNS[1:], data / "theirs")
+    fig = {"file": "both.png", "kind": "runs", "with": ["theirs"]}
+    export(store, RUNS[:1], data / "mine", figures=[fig])
+    written, table = redraw(data / "mine", tmp_path / "figs")
+    assert [p.name for p in written] == ["both.png"] and len(table) == 1  # the summary stays its own
+    export(store, RUNS[:1], data / "mine", figures=[{"file": "alone.png", "kind": "runs"}])
+    redraw(data / "mine", tmp_path / "figs")
+    both, alone = (mpimg.imread(tmp_path / "figs" / f) for f in ("both.png", "alone.png"))
+    assert both.std() > 0.05 and (both.shape != alone.shape or np.abs(both - alone).max() > 0)  # theirs drawn too
+    for bad, says in ((["../theirs"], "with must be a list"), ("theirs", "with must be a list"),
+                      (["nowhere"], "with 'nowhere': no experiment there")):
+        with pytest.raises(ValueError, match=re.escape(says)):
+            check_figure(data / "mine", {"file": "f.png", "with": bad})

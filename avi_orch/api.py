@@ -148,11 +148,12 @@ class Run:
 
 def run(task: Task | str | Path, store: str | Path = "artifacts", *, name: str | None = None,
         workers: int | None = None, force: bool = False, progress: bool = True,
-        tensorboard: str | Path | None = None) -> Run:
+        tensorboard: str | Path | None = None, results_data: str | Path | None = None) -> Run:
     """Run ``task`` (a ``Task`` or a task file's path) to completion in ``store``, as ``avi-orch run``
     does: running it again resumes, and finished jobs are store lookups. ``workers``: processes (default
     one per core; 0 runs every job in this process). ``progress``: print the per-round lines.
-    ``tensorboard``: a folder for TensorBoard scalars, written as the jobs finish (``avi_orch.tracking``)."""
+    ``tensorboard``: a folder for TensorBoard scalars, written as the jobs finish; ``results_data``: an
+    experiment folder the run's tables are exported into after each round (both ``avi_orch.tracking``)."""
     if not isinstance(task, Task):
         task = Task.from_toml(task)
     if workers is not None:
@@ -160,7 +161,8 @@ def run(task: Task | str | Path, store: str | Path = "artifacts", *, name: str |
     result_store = open_store(store, create=True)
     result_store.clean_tmp()
     request = RunRequest(task, result_store, name, workers=workers, force=force,
-                         tensorboard=None if tensorboard is None else str(tensorboard))
+                         tensorboard=None if tensorboard is None else str(tensorboard),
+                         results_data=None if results_data is None else str(results_data))
     run_name, _ = execute_run(request, print if progress else _quiet)
     return Run(result_store, run_name)
 

@@ -46,7 +46,8 @@ class AAVI:
         self.options = [(q, j, t) for q, out in enumerate(task.edges) for j, t in enumerate(out)]
         self.learner = LEARNERS.get(task.learner_kind)
         self._identities: dict[str, str] = {}  # store key -> identity, for the keys this graph made
-        self.on_round: Callable[[int, pd.Series, float], None] | None = None  # e.g. a TensorBoard tracker
+        # (round, its evaluation row, wall seconds, found done in the store), e.g. a TensorBoard tracker
+        self.on_round: Callable[[int, pd.Series, float, bool], None] | None = None
 
     def run(self, policies: list[str] | None = None, distribution: str | None = None) -> pd.DataFrame:
         """All rounds; ``policies`` and ``distribution`` seed the first round (fine-tuning stored options)."""
@@ -147,14 +148,14 @@ class AAVI:
         return self.spec("evaluate", {"episodes": self.task.evaluation.episodes, "samples": samples, "round": i},
                          {"plan": plan.key, "policies": policies}, "", i)
 
-    def report(self, evaluation: JobSpec, rounds: int) -> None:
+    def report(self, evaluation: JobSpec, rounds: int, cached: bool) -> None:
         row = self.store.read(evaluation.key).iloc[0]
         wall = self.scheduler.wall_of(evaluation.key)
         self.echo(f"round {evaluation.round:>2}/{rounds}  samples {int(row.samples):>11,}  "
                   f"success {row.success_rate:.3f}  return {row.discounted_return:.3f}  wall {wall:6.1f}s  "
                   f"plan {row.plan}")
         if self.on_round is not None:
-            self.on_round(evaluation.round, row, wall)
+            self.on_round(evaluation.round, row, wall, cached)
 
     def plan_options(self, plan_key: str) -> list[int]:
         """The options the plan walks from the initial region, in order."""
@@ -228,7 +229,7 @@ class Rounds:
             self.made_by[i + self.lag] = spec.key
             made += self._collect(i + 1)
         elif spec.kind == "evaluate":
-            self.graph.report(spec, self.rounds)
+            self.graph.report(spec, self.rounds, outcome.cached)
         return made + self._released() + self._evaluations()
 
     def _d(self, i: int) -> str | None:
@@ -317,7 +318,7 @@ class Transfer:
             return [self.graph.plan(spec)]
         if spec.kind == "plan":
             return [self.graph.evaluation(spec, self.policies, self.samples, 1)]
-        self.graph.report(spec, 1)
+        self.graph.report(spec, 1, outcome.cached)
         return []
 
 

@@ -34,7 +34,13 @@ from avi_orch.store.health import catalog_json
 from avi_orch.store.locks import file_lock, store_lock
 from avi_orch.store.payloads import NO_SPACE
 from avi_orch.task import WHOLE_TASK, Task, TaskError, apply_overrides, parse_task, task_from_dict
-from avi_orch.tracking import TensorBoardTracker, TrackingError, check_tensorboard
+from avi_orch.tracking import (
+    ResultsDataTracker,
+    TensorBoardTracker,
+    TrackingError,
+    check_results_data,
+    check_tensorboard,
+)
 
 Echo = Callable[[str], None]
 
@@ -122,6 +128,7 @@ class RunRequest:
     options_from: str | None = None  # reuse another run's final options
     tty: bool = False
     tensorboard: str | None = None  # a folder for TensorBoard event files (``tracking``)
+    results_data: str | None = None  # an experiment folder the run is exported into as it goes (``tracking``)
 
 
 def execute_run(req: RunRequest, echo: Echo) -> tuple[str, pd.DataFrame]:
@@ -157,11 +164,13 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
                  distribution: str | None,
                  factory: Callable[[], Executor], n_workers: int) -> tuple[str, pd.DataFrame]:
     store = req.store
-    if req.tensorboard:
-        try:
-            check_tensorboard(req.tensorboard)  # before anything is written
-        except TrackingError as exc:
-            raise RunError(str(exc)) from None
+    try:  # before anything is written
+        if req.tensorboard:
+            check_tensorboard(req.tensorboard)
+        if req.results_data:
+            check_results_data(req.results_data)
+    except TrackingError as exc:
+        raise RunError(str(exc)) from None
     origin = json.dumps({"run": req.options_from, "algorithm": task.algorithm}) if req.options_from else None
     with run_lock(store, run):
         offset = prepare_run(store, task, run, req.force, origin)
@@ -179,6 +188,7 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
         per_round = n_options * task.avi.train_chunks
         printer = progress_printer(echo, req.tty, per_round)
         tracker = TensorBoardTracker(req.tensorboard, run, store) if req.tensorboard else None
+        exporter = ResultsDataTracker(req.results_data, run, store) if req.results_data else None
 
         def on_event(what: str, outcome: Any, done: int, total: int) -> None:
             printer(what, outcome, done, total)
@@ -190,8 +200,13 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
                               checkpoint_steps=req.checkpoint_steps, max_attempts=req.max_attempts,
                               slots=None if req.dask else n_workers + 1 if n_workers else 1)
         graph = job_graph(task, store, scheduler, echo)
-        if tracker is not None:
-            graph.on_round = tracker.on_round
+
+        def on_round(round_: int, row: pd.Series, wall: float, cached: bool) -> None:
+            for hook in (tracker, exporter):
+                if hook is not None:
+                    hook.on_round(round_, row, wall, cached)
+
+        graph.on_round = on_round
 
         def disk_full(detail: str) -> DiskFull:
             """A full disk interrupts the run (it is not the job's fault): free what the killed workers left
@@ -234,6 +249,8 @@ def _execute_run(req: RunRequest, echo: Echo, task: Task, run: str, policies: li
                 tracker.close()
         scheduler.close()
         store.set_status(run, "done")
+        if exporter is not None:  # after "done", so runs.csv says so
+            exporter.close()
     return run, evaluations
 
 

@@ -1,15 +1,26 @@
-"""Live tracking: TensorBoard scalars written by the coordinator as jobs finish (``--tensorboard DIR``).
+"""Live tracking, written by the coordinator as jobs finish: TensorBoard scalars (``--tensorboard DIR``)
+and the run's results as data (``--results-data DIR``).
 
 Per round (step = the round): ``task/success``, ``task/return``, ``task/samples``, ``task/wall_seconds``,
 and ``task_by_samples/success`` with the run's env samples as the step, the x-axis of the paper's
 figures. Per option (step = the round): ``option/<edge>/<statistic>`` from the last row of the train
 job's ``training`` table: success, distance to the target, and the learner's losses or objective.
 Every value is read from the store, so the event files say what ``avi-orch results`` says.
+
+``--results-data DIR`` exports the run into the experiment folder DIR (``results_data.export``, the
+folder's name is the experiment's) after each newly evaluated round and when the run stops, so a run
+longer than a working day leaves its finished rounds as tables to commit (docs/RESULTS.md, "Results as
+data"). An export reads every round of the run, so it is skipped while the time since the last one is
+under ``EXPORT_SPACING`` times that export's duration (at most about a tenth of the coordinator's time);
+the run's end exports once more (the rounds skipped, and its final status).
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +28,9 @@ import pandas as pd
 
 from avi_orch.keys import companion_identity
 from avi_orch.store import Store, StoreError
+
+log = logging.getLogger(__name__)
+EXPORT_SPACING = 10  # an export waits for 10x the last one's duration since it ended
 
 # training-table columns written per option (those a learner's table has)
 OPTION_COLUMNS = ("success", "distance", "crash", "critic_loss", "actor_loss", "objective_mean", "objective_max")
@@ -71,7 +85,7 @@ class TensorBoardTracker:
             if column in training and _finite(last[column]):
                 self.writer.add_scalar(f"option/{spec.edge}/{column}", float(last[column]), spec.round)
 
-    def on_round(self, round_: int, row: pd.Series, wall_seconds: float) -> None:
+    def on_round(self, round_: int, row: pd.Series, wall_seconds: float, cached: bool) -> None:
         """A round's evaluation (the row ``avi-orch results`` shows)."""
         scalars = {"success": row.success_rate, "return": row.discounted_return, "samples": row.samples,
                    "wall_seconds": wall_seconds}
@@ -89,3 +103,62 @@ def _finite(value: Any) -> bool:
         return math.isfinite(float(value))
     except (TypeError, ValueError):
         return False
+
+
+def check_results_data(folder: str | Path) -> None:
+    """``TrackingError`` (one line) unless ``folder`` can be an experiment folder for ``--results-data``: a
+    folder (or one to make) whose name is an experiment's and whose tables, if any, read back."""
+    from avi_orch.results_data import read_experiment
+
+    fix = "give an experiment's folder, e.g. --results-data docs/results/data/my-experiment"
+    path = Path(folder)
+    if not str(folder).strip() or path.name in ("", ".", ".."):
+        raise TrackingError(f"--results-data {folder!r}: {fix}")
+    for parent in (path, *path.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise TrackingError(f"--results-data {folder}: {parent} is a file; {fix}")
+            break
+    if path.is_dir():
+        try:
+            read_experiment(path)
+        except (OSError, ValueError, UnicodeDecodeError) as exc:
+            raise TrackingError(f"--results-data {folder}: its tables do not read back ({exc}); "
+                                "give another folder, or move this one aside") from None
+
+
+class ResultsDataTracker:
+    """Exports one run into the experiment folder ``folder`` as its rounds are evaluated (module docstring)."""
+
+    def __init__(self, folder: str | Path, run: str, store: Store, warn: Callable[[str], None] = log.warning,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        check_results_data(folder)
+        self.folder, self.run, self.store, self.warn, self.clock = Path(folder), run, store, warn, clock
+        self.pending = False  # a round evaluated that the folder does not hold yet
+        self.reported = False  # any round at all (the run's end then exports its final status)
+        self.next_at = -math.inf  # the clock time before which an export is skipped
+
+    def on_round(self, round_: int, row: pd.Series, wall_seconds: float, cached: bool) -> None:
+        """Found rounds (a resume) are already exported, or will be at the run's end."""
+        self.pending = self.reported = True
+        if not cached and self.clock() >= self.next_at:
+            self.export(f"round {round_}")
+
+    def export(self, what: str) -> None:
+        from avi_orch.results_data import export
+
+        began = self.clock()
+        try:
+            export(self.store, [self.run], self.folder)
+        except (OSError, ValueError, StoreError) as exc:  # the run goes on; its store has every round
+            self.warn(f"--results-data {self.folder}: {what} not exported ({exc}); export it later with "
+                      f"'python bench/export_results.py --store {self.store.location} --experiment "
+                      f"{self.folder.name} --data {self.folder.parent} {self.run}'")
+            return
+        ended = self.clock()
+        self.pending, self.next_at = False, ended + EXPORT_SPACING * (ended - began)
+
+    def close(self) -> None:
+        """The run has stopped: export once more, for the rounds skipped and the run's final status."""
+        if self.reported:
+            self.export("the run's end")

@@ -1,11 +1,16 @@
-"""TensorBoard scalars written as the jobs finish, read back with TensorBoard's own reader."""
+"""Live tracking: TensorBoard scalars read back with TensorBoard's own reader, and results data exported
+as the rounds finish."""
 
 import numpy as np
+import pandas as pd
+import pytest
 from click.testing import CliRunner
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from avi_orch import load_run
+from avi_orch import load_run, open_store, results_data
 from avi_orch.cli import main
+from avi_orch.results_data import export, read_experiment
+from avi_orch.tracking import ResultsDataTracker
 
 from .conftest import JOBS
 
@@ -41,5 +46,74 @@ def test_a_bad_tensorboard_folder_is_one_line_before_anything_is_written(tmp_pat
     res = CliRunner().invoke(main, ["run", str(JOBS / "four_rooms_tiny.toml"), "--store", str(tmp_path / "s"),
                                     "--tensorboard", str(blocker / "tb")])
     assert res.exit_code == 2 and "--tensorboard" in res.output and "is a file" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists()
+
+
+def test_results_data_holds_each_round_as_the_run_goes_and_matches_an_export(tmp_path):
+    store, data = tmp_path / "s", tmp_path / "data"
+    args = ["--store", str(store), "--workers", "0", "--results-data", str(data / "tiny")]
+    res = CliRunner().invoke(main, ["run", str(JOBS / "four_rooms_tiny.toml"), "--set", "avi.rounds=1", *args])
+    assert res.exit_code == 0, res.output
+    assert read_experiment(data / "tiny")["evaluations"].iteration.tolist() == [1]
+    res = CliRunner().invoke(main, ["resume", "four-rooms-tiny", "--set", "avi.rounds=2", *args])
+    assert res.exit_code == 0, res.output
+    got = read_experiment(data / "tiny")
+    assert got["evaluations"].iteration.tolist() == [1, 2] and got["runs"].status.tolist() == ["done"]
+    run = load_run(store, "four-rooms-tiny")
+    np.testing.assert_array_equal(got["evaluations"].success_rate, run.evaluations.success_rate)
+    assert set(got["meta"]["exports"]) == {"four-rooms-tiny"}
+    # the same tables as an export made afterwards from the store alone
+    export(open_store(store, readonly=True), ["four-rooms-tiny"], data / "again", "tiny")
+    for name in ("evaluations.csv", "training.csv", "runs.csv"):
+        assert (data / "tiny" / name).read_bytes() == (data / "again" / name).read_bytes(), name
+
+
+def test_results_data_exports_are_spaced_by_their_cost_and_a_failed_one_only_warns(tmp_path, monkeypatch):
+    store = tmp_path / "s"
+    res = CliRunner().invoke(main, ["run", str(JOBS / "four_rooms_tiny.toml"), "--store", str(store),
+                                    "--workers", "0", "--set", "avi.rounds=1"])
+    assert res.exit_code == 0, res.output
+    now, calls, warnings = [0.0], [], []
+
+    def slow_export(*args, **kw):  # each export takes 1 s of the fake clock
+        calls.append(now[0])
+        now[0] += 1.0
+        return real_export(*args, **kw)
+
+    real_export = results_data.export
+    monkeypatch.setattr(results_data, "export", slow_export)
+    tracker = ResultsDataTracker(tmp_path / "exp", "four-rooms-tiny", open_store(store, readonly=True),
+                                 warnings.append, lambda: now[0])
+    row = pd.Series({"success_rate": 1.0})
+    tracker.on_round(1, row, 0.0, True)  # found done (a resume): left for the end
+    assert calls == [] and tracker.pending
+    tracker.on_round(2, row, 0.0, False)  # exported, at t = 0; the next waits until 1 + 10 x 1
+    now[0] = 10.5
+    tracker.on_round(3, row, 0.0, False)
+    assert calls == [0.0] and tracker.pending
+    now[0] = 11.0
+    tracker.on_round(4, row, 0.0, False)
+    assert calls == [0.0, 11.0] and not tracker.pending
+    tracker.on_round(5, row, 0.0, True)
+    (tmp_path / "exp" / "meta.json").write_text("{damaged")
+    tracker.close()  # the end exports (the skipped round 5, the final status), and fails here
+    assert len(calls) == 3 and tracker.pending
+    assert len(warnings) == 1 and "not exported" in warnings[0] and "bench/export_results.py" in warnings[0]
+
+
+@pytest.mark.parametrize("damage", ["file", "meta", "dots"])
+def test_a_bad_results_data_folder_is_one_line_before_anything_is_written(tmp_path, damage):
+    folder = tmp_path / "exp"
+    if damage == "file":
+        folder.write_text("x")
+    elif damage == "meta":
+        folder.mkdir()
+        (folder / "meta.json").write_text("{not json")
+    else:
+        folder = f"{tmp_path}/.."  # no experiment's name
+    res = CliRunner().invoke(main, ["run", str(JOBS / "four_rooms_tiny.toml"), "--store", str(tmp_path / "s"),
+                                    "--results-data", str(folder)])
+    assert res.exit_code == 2 and res.output.startswith("avi-orch: error: --results-data"), res.output
     assert len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "s").exists()

@@ -25,7 +25,7 @@ from avi_orch.runs import (
 from avi_orch.store import DiskFull, StoreError, StoreUnavailable
 from avi_orch.tables import ResultStore, open_store, table
 from avi_orch.task import Task, TaskError, apply_overrides, load_task, task_from_dict
-from avi_orch.tracking import TrackingError, check_tensorboard
+from avi_orch.tracking import TrackingError, check_results_data, check_tensorboard
 
 
 def _remember_catalog(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
@@ -161,6 +161,9 @@ def execution_options(f):
                      help="Attempts per job before the run fails.")(f)
     f = click.option("--tensorboard", metavar="DIR",
                      help="Write TensorBoard scalars under DIR/<run> as jobs finish (tensorboard --logdir DIR).")(f)
+    f = click.option("--results-data", metavar="DIR",
+                     help="Export the run's tables into the experiment folder DIR after each round and at the end "
+                          "(e.g. docs/results/data/my-experiment; redraw with bench/redraw.py).")(f)
     return f
 
 
@@ -182,11 +185,13 @@ def check_options(name: str | None, seed: int | None, execution: dict[str, objec
         fail(str(exc))
     if execution.get("dask") is not None and (problem := check_dask(str(execution["dask"]))):
         fail(problem)
-    if execution.get("tensorboard") is not None:
-        try:
+    try:
+        if execution.get("tensorboard") is not None:
             check_tensorboard(str(execution["tensorboard"]))
-        except TrackingError as exc:
-            fail(str(exc))
+        if execution.get("results_data") is not None:
+            check_results_data(str(execution["results_data"]))
+    except TrackingError as exc:
+        fail(str(exc))
 
 
 def cli_store(path: str, create: bool = False, readonly: bool = False) -> ResultStore:

@@ -172,7 +172,7 @@ def draw_transfer(data: pd.DataFrame, out: str | Path, n_learning: int, n_transf
 def _save(fig: Any, ax: Any, out: str | Path) -> None:
     """A curve figure's grid and legend, written to ``out``."""
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)

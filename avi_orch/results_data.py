@@ -20,12 +20,14 @@ runs again gives byte-identical CSVs; every file is written to a temporary file 
 from __future__ import annotations
 
 import datetime as dt
+import fcntl
 import json
 import os
 import platform
 import subprocess
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -198,8 +200,27 @@ def export(store: Store, runs: list[str], folder: str | Path, experiment: str | 
         raise ValueError("no runs to export")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    experiment = experiment or folder.name
     new = store_tables(store, runs)
+    with _folder_locked(folder):
+        _merge(store, runs, new, folder, experiment or folder.name, figures, repo)
+    return folder
+
+
+@contextmanager
+def _folder_locked(folder: Path) -> Iterator[None]:
+    """The experiment folder to one export at a time: a blocking flock on the folder itself (no lock file
+    is left in the repository), so the runs of a sweep, or two processes, exporting into one folder
+    merge one after another instead of dropping each other's rows."""
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # and with it the lock
+
+
+def _merge(store: Store, runs: list[str], new: dict[str, pd.DataFrame], folder: Path, experiment: str,
+           figures: list[dict[str, Any]] | None, repo: str | Path | None) -> None:
     old = read_experiment(folder)
     for name in KEYS:
         kept = old[name][~old[name].run.isin(runs)] if len(old[name]) else old[name]
@@ -226,7 +247,6 @@ def export(store: Store, runs: list[str], folder: str | Path, experiment: str | 
     meta["exports"] = dict(sorted(meta["exports"].items()))
     meta["tasks"] = dict(sorted(meta["tasks"].items()))
     _write_atomic(folder / "meta.json", json.dumps(meta, indent=1, sort_keys=False) + "\n")
-    return folder
 
 
 def labelled(data: dict[str, Any]) -> pd.DataFrame:

@@ -389,11 +389,12 @@ def sweep_tasks(base: Task, seeds: list[int], overrides: list[str], origin: str)
 
 
 def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, echo: Echo,
-              catalog: str | None = None) -> dict[str, str]:
+              catalog: str | None = None, results_data: str | None = None) -> dict[str, str]:
     """Run several runs at once on one shared executor, so their jobs interleave on the pool.
 
     Each run has its own thread, store connection, lock and scheduler; runs whose jobs have
-    identical keys share the artifacts through the store. Returns each run's final status.
+    identical keys share the artifacts through the store. ``results_data``: an experiment folder every
+    run is exported into as it goes (``tracking.ResultsDataTracker``). Returns each run's final status.
     """
     status: dict[str, str] = {}
     Store(store_root, catalog=catalog).close()  # create the catalog once, before the threads open it together
@@ -409,8 +410,14 @@ def run_sweep(tasks: list[tuple[str, Task]], store_root: str, executor: Any, ech
             with run_lock(store, run):
                 offset = prepare_run(store, task, run)
                 scheduler = Scheduler(store, run, lambda: executor, clock_offset=offset, owns_executor=False)
-                job_graph(task, store, scheduler, lambda line: echo(f"[{run}] {line}")).run()
+                graph = job_graph(task, store, scheduler, lambda line: echo(f"[{run}] {line}"))
+                exporter = ResultsDataTracker(results_data, run, store) if results_data else None
+                if exporter is not None:
+                    graph.on_round = exporter.on_round
+                graph.run()
                 store.set_status(run, "done")
+                if exporter is not None:
+                    exporter.close()
                 status[run] = "done"
         except Exception as exc:  # reported per run; the other runs go on
             state = "interrupted" if is_disk_full(exc) or NO_SPACE in str(exc) else "failed"

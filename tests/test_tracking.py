@@ -117,3 +117,18 @@ def test_a_bad_results_data_folder_is_one_line_before_anything_is_written(tmp_pa
     assert res.exit_code == 2 and res.output.startswith("avi-orch: error: --results-data"), res.output
     assert len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "s").exists()
+
+
+def test_a_sweep_exports_every_run_into_one_folder(tmp_path):
+    store, folder = tmp_path / "s", tmp_path / "data" / "sweep"
+    res = CliRunner().invoke(main, ["sweep", str(JOBS / "four_rooms_tiny.toml"), "--store", str(store), "--seeds",
+                                    "0-2", "--workers", "1", "--set", "avi.rounds=2", "--results-data", str(folder)])
+    assert res.exit_code == 0, res.output
+    got = read_experiment(folder)
+    runs = ["four-rooms-tiny-rounds2", "four-rooms-tiny-rounds2-seed1", "four-rooms-tiny-rounds2-seed2"]
+    assert sorted(got["runs"].run) == runs and set(got["runs"].status) == {"done"}
+    assert got["evaluations"].groupby("run").iteration.apply(list).to_dict() == dict.fromkeys(runs, [1, 2])
+    assert sorted(got["meta"]["exports"]) == runs
+    export(open_store(store, readonly=True), runs, tmp_path / "again", "sweep")
+    for name in ("evaluations.csv", "training.csv", "runs.csv"):
+        assert (folder / name).read_bytes() == (tmp_path / "again" / name).read_bytes(), name

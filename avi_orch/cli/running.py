@@ -39,6 +39,7 @@ from avi_orch.store.layout import MARKER, contents, unmake
 from avi_orch.store.objects import is_remote, local_path
 from avi_orch.tables import open_store
 from avi_orch.task import TaskError, apply_overrides, parse_task, task_from_dict
+from avi_orch.tracking import TrackingError, check_results_data
 
 
 @main.command()
@@ -191,7 +192,10 @@ def parse_seeds(text: str) -> list[int]:
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a task field, e.g. --set learner.iterations=100 (repeatable).")
 @click.option("--workers", type=int, help="Worker processes shared by all runs (default: one per core).")
-def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...], workers: int | None) -> None:
+@click.option("--results-data", metavar="DIR",
+              help="Export every run's tables into the experiment folder DIR after each round and at its end.")
+def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...], workers: int | None,
+          results_data: str | None) -> None:
     """Run TASK_FILE for several seeds (and overrides) at once; the runs' jobs interleave on one pool."""
     base = cli_task(task_file)
     try:
@@ -201,7 +205,9 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
             check_name(run_name, "the sweep's run name (the task's name, the --set suffix and the seed)")
         if workers is not None:
             check_number(workers, "--workers", {"ge": 1, "le": 1024}, whole=True)  # the runs share one pool
-    except TaskError as exc:
+        if results_data is not None:
+            check_results_data(results_data)
+    except (TaskError, TrackingError) as exc:
         fail(str(exc))
     cli_store(store_path, create=True).close()  # one line for a file, a link or a foreign folder as --store
     n_workers = default_workers() if workers is None else workers
@@ -209,7 +215,7 @@ def sweep(task_file: str, store_path: str, seeds: str, overrides: tuple[str, ...
     click.echo(f"sweep: {len(tasks)} runs of {base.name} on {counted(n_workers, 'worker')}, "
                f"store {store_path}")
     try:
-        status = run_sweep(tasks, store_path, executor, click.echo, catalog_dir())
+        status = run_sweep(tasks, store_path, executor, click.echo, catalog_dir(), results_data)
     except KeyboardInterrupt:
         terminate_workers(executor)
         click.echo("interrupted; re-run the same sweep command to resume", err=True)

@@ -190,6 +190,29 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def check_experiment_folder(folder: str | Path) -> None:
+    """``ValueError`` (one line) unless ``folder`` can take an export: absent, empty, or an experiment's
+    folder (it has meta.json) whose tables read back. A file, a symbolic link or a folder of other
+    files (a home directory, a source tree) is refused, since an export writes its tables there."""
+    folder = Path(folder)
+    if folder.is_symlink():
+        raise ValueError(f"{folder} is a symbolic link; give the experiment's folder itself")
+    if not folder.exists():
+        return
+    if not folder.is_dir():
+        raise ValueError(f"{folder} is a file; give an experiment's folder")
+    if not (folder / "meta.json").is_file():
+        if any(folder.iterdir()):
+            raise ValueError(f"{folder} holds other files and no meta.json, so it is no experiment's folder; "
+                             "give a new folder or an experiment's")
+        return
+    try:
+        read_experiment(folder)
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{folder}: its tables do not read back ({exc}); move the folder aside or repair "
+                         "it from git") from None
+
+
 def export(store: Store, runs: list[str], folder: str | Path, experiment: str | None = None,
            figures: list[dict[str, Any]] | None = None, repo: str | Path | None = None) -> Path:
     """Export ``runs`` of ``store`` into ``folder`` (the experiment's folder, made if missing), merged
@@ -199,6 +222,7 @@ def export(store: Store, runs: list[str], folder: str | Path, experiment: str | 
     if not runs:
         raise ValueError("no runs to export")
     folder = Path(folder)
+    check_experiment_folder(folder)
     folder.mkdir(parents=True, exist_ok=True)
     new = store_tables(store, runs)
     with _folder_locked(folder):

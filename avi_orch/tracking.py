@@ -107,24 +107,22 @@ def _finite(value: Any) -> bool:
 
 def check_results_data(folder: str | Path) -> None:
     """``TrackingError`` (one line) unless ``folder`` can be an experiment folder for ``--results-data``: a
-    folder (or one to make) whose name is an experiment's and whose tables, if any, read back."""
-    from avi_orch.results_data import read_experiment
+    new, empty or experiment's folder (``results_data.check_experiment_folder``) with an experiment's name."""
+    from avi_orch.results_data import check_experiment_folder
 
     fix = "give an experiment's folder, e.g. --results-data docs/results/data/my-experiment"
     path = Path(folder)
     if not str(folder).strip() or path.name in ("", ".", ".."):
         raise TrackingError(f"--results-data {folder!r}: {fix}")
-    for parent in (path, *path.parents):
+    for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
                 raise TrackingError(f"--results-data {folder}: {parent} is a file; {fix}")
             break
-    if path.is_dir():
-        try:
-            read_experiment(path)
-        except (OSError, ValueError, UnicodeDecodeError) as exc:
-            raise TrackingError(f"--results-data {folder}: its tables do not read back ({exc}); "
-                                "give another folder, or move this one aside") from None
+    try:
+        check_experiment_folder(path)
+    except ValueError as exc:
+        raise TrackingError(f"--results-data {folder}: {exc}") from None
 
 
 class ResultsDataTracker:

@@ -32,5 +32,8 @@ show "--dask local:0" $A run ok.toml --store s4 --dask local:0
 show "--dask unreachable" env DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT=2s $A run ok.toml --store s5 --dask tcp://127.0.0.1:9
 show "--store zzz://b/x" $A run ok.toml --store zzz://b/x --catalog c1
 show "--store s3:// (no bucket)" $A runs --store s3://
-echo "nothing written: $(ls -d s1 s2/runs/x* s3 s4 s5/runs/x* c1 ../x 2>/dev/null | tr '\n' ' ')"
+mkdir -p bad-exp && echo '{damaged' > bad-exp/meta.json
+show "--results-data is a file" $A run ok.toml --store s6 --results-data ok.toml
+show "--results-data damaged" $A run ok.toml --store s6 --results-data bad-exp
+echo "nothing written: $(ls -d s1 s2/runs/x* s3 s4 s5/runs/x* s6 c1 ../x 2>/dev/null | tr '\n' ' ')"
 rm -rf "$W"

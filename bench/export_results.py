@@ -36,7 +36,10 @@ def main(argv: list[str] | None = None) -> None:
         ap.error(str(exc))
     figures = [{"file": "{experiment}.png", "kind": "transfer"}] if args.transfer else None
     folder = Path(args.data) / args.experiment
-    export(store, runs, folder, args.experiment, figures, ROOT)  # None: keep the folder's list (new: the default)
+    try:
+        export(store, runs, folder, args.experiment, figures, ROOT)  # None: keep the folder's list (new: the default)
+    except ValueError as exc:
+        ap.error(str(exc))
     print(f"exported {len(runs)} run(s) to {folder}: {', '.join(runs)}")
 
 

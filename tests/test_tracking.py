@@ -127,8 +127,27 @@ def test_a_sweep_exports_every_run_into_one_folder(tmp_path):
     got = read_experiment(folder)
     runs = ["four-rooms-tiny-rounds2", "four-rooms-tiny-rounds2-seed1", "four-rooms-tiny-rounds2-seed2"]
     assert sorted(got["runs"].run) == runs and set(got["runs"].status) == {"done"}
-    assert got["evaluations"].groupby("run").iteration.apply(list).to_dict() == dict.fromkeys(runs, [1, 2])
+    assert got["evaluations"].groupby("run").iteration.apply(list).to_dict() == {run: [1, 2] for run in runs}
     assert sorted(got["meta"]["exports"]) == runs
     export(open_store(store, readonly=True), runs, tmp_path / "again", "sweep")
     for name in ("evaluations.csv", "training.csv", "runs.csv"):
         assert (folder / name).read_bytes() == (tmp_path / "again" / name).read_bytes(), name
+
+
+@pytest.mark.parametrize("kind", ["symlink", "foreign"])
+def test_results_data_never_writes_into_a_link_or_a_folder_of_other_files(tmp_path, kind):
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (target / "notes.txt").write_text("mine")
+    folder, empty = tmp_path / "exp", tmp_path / "empty"
+    empty.mkdir()
+    if kind == "symlink":
+        folder.symlink_to(empty, target_is_directory=True)
+    else:
+        folder = target
+    res = CliRunner().invoke(main, ["run", str(JOBS / "four_rooms_tiny.toml"), "--store", str(tmp_path / "s"),
+                                    "--results-data", str(folder)])
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1, res.output
+    assert ("symbolic link" if kind == "symlink" else "no experiment's folder") in res.output
+    assert sorted(p.name for p in target.iterdir()) == ["notes.txt"] and not (tmp_path / "s").exists()
+    assert not any(empty.iterdir())

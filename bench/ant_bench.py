@@ -185,18 +185,24 @@ def stacked(agents: int = 3, n: int = 300) -> None:
 
 def train(rounds: int, steps: int | None, store_root: str, workers: int, settings: list[str] | None = None,
           name: str | None = None, until: float = 0.8, wall_budget: float = float("inf"),
-          task_file: Path = ROOT / "jobs" / "ant_maze.toml") -> None:
+          task_file: Path = ROOT / "jobs" / "ant_maze.toml", results_data: str | None = None) -> None:
     """The ant task round after round until the task success reaches ``until`` or the run's wall clock passes
     ``wall_budget`` seconds (checked after each round), at most ``rounds`` rounds. Each step re-runs the
     task with one more round: the finished rounds are found in the store, so an interrupted benchmark
-    resumes where it stopped (run it again with the same arguments)."""
+    resumes where it stopped (run it again with the same arguments). ``results_data``: an experiment
+    folder the run is exported into after each round (``avi-orch run --results-data``)."""
     import tomllib
 
     from avi_orch import open_store
     from avi_orch.progress import progress_printer
+    from avi_orch.results_data import export
     from avi_orch.runs import job_graph, prepare_run, run_lock
     from avi_orch.scheduler import Scheduler, process_pool
     from avi_orch.task import apply_overrides, task_from_dict
+    from avi_orch.tracking import check_results_data
+
+    if results_data is not None:
+        check_results_data(results_data)
 
     settings = ([f"learner.steps={steps}"] if steps is not None else []) + list(settings or [])
     # the settings are checked before the store is made: bad input writes nothing
@@ -217,10 +223,14 @@ def train(rounds: int, steps: int | None, store_root: str, workers: int, setting
                 job_graph(task, store, scheduler, print).run()  # A-AVI, or the flat baseline (ant_maze_flat)
             finally:
                 scheduler.close()
+            if results_data is not None:
+                export(store, [run], results_data)
             last = store.table("evaluations", run=run).iloc[-1]
             if last.success_rate >= until or last.wall_seconds >= wall_budget:
                 break
         store.set_status(run, "done")
+    if results_data is not None:
+        export(store, [run], results_data)  # the final status
     report(store, run, task.avi.estimate_rollouts)
 
 
@@ -289,6 +299,9 @@ def main() -> None:
                         help="the ant task file of the A-AVI rounds (default jobs/ant_maze.toml)")
     parser.add_argument("--until", type=float, default=0.8, help="stop once the task success reaches this")
     parser.add_argument("--wall-budget", type=float, default=float("inf"), help="stop after this many seconds")
+    parser.add_argument("--results-data", metavar="DIR",
+                        help="export the run into this experiment folder after each round, e.g. "
+                             "docs/results/data/antmaze-aavi-seeds")
     args = parser.parse_args()
     if args.report:
         from avi_orch import open_store
@@ -311,12 +324,15 @@ def main() -> None:
 
         from avi_orch.store import StoreError
         from avi_orch.task import TaskError
+        from avi_orch.tracking import TrackingError
 
         if math.isnan(args.wall_budget) or args.wall_budget <= 0 or args.rounds <= 0:
             sys.exit("ant_bench: error: --wall-budget and --rounds must be positive numbers")
         try:
             train(args.rounds, args.steps, args.store, args.workers, args.settings, args.name, args.until,
-                  args.wall_budget, args.task)
+                  args.wall_budget, args.task, args.results_data)
+        except TrackingError as exc:  # a bad --results-data
+            sys.exit(f"ant_bench: error: {exc}")
         except StoreError as exc:  # the run is already running, the store is locked or damaged
             sys.exit(f"ant_bench: error: {exc}")
         except TaskError as exc:  # a bad --set or --steps

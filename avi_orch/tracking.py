@@ -8,11 +8,12 @@ job's ``training`` table: success, distance to the target, and the learner's los
 Every value is read from the store, so the event files say what ``avi-orch results`` says.
 
 ``--results-data DIR`` exports the run into the experiment folder DIR (``results_data.export``, the
-folder's name is the experiment's) after each newly evaluated round and when the run stops, so a run
+folder's name is the experiment's) after each newly evaluated round and when the run ends, so a run
 longer than a working day leaves its finished rounds as tables to commit (docs/RESULTS.md, "Results as
 data"). An export reads every round of the run, so it is skipped while the time since the last one is
 under ``EXPORT_SPACING`` times that export's duration (at most about a tenth of the coordinator's time);
-the run's end exports once more (the rounds skipped, and its final status).
+the run's end exports once more (the rounds skipped, and its final status). An interrupted run's
+skipped rounds are exported when it is resumed and ends.
 """
 
 from __future__ import annotations

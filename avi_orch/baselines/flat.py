@@ -70,7 +70,7 @@ class FlatRounds:
         if spec.kind == "plan":
             evaluation = self.graph.evaluation(spec, [self.trained[i]], self.samples, i)
             return [evaluation] + ([self._train(i + 1, self.trained[i])] if i < self.rounds else [])
-        self.graph.report(spec, self.rounds)
+        self.graph.report(spec, self.rounds, outcome.cached)
         return []
 
     def _train(self, i: int, previous: str | None) -> JobSpec:

@@ -136,11 +136,19 @@ class ResultsDataTracker:
         self.pending = False  # a round evaluated that the folder does not hold yet
         self.reported = False  # any round at all (the run's end then exports its final status)
         self.next_at = -math.inf  # the clock time before which an export is skipped
+        self.exported = self._rounds_in_folder()  # a resume's found rounds that need no export
+
+    def _rounds_in_folder(self) -> set[int]:
+        from avi_orch.results_data import read_experiment
+
+        ev = read_experiment(self.folder)["evaluations"] if self.folder.is_dir() else pd.DataFrame()
+        return set(ev.loc[ev.run == self.run, "iteration"].astype(int)) if len(ev) else set()
 
     def on_round(self, round_: int, row: pd.Series, wall_seconds: float, cached: bool) -> None:
-        """Found rounds (a resume) are already exported, or will be at the run's end."""
+        """A round found done (a resume) is exported only if the folder lacks it (a run stopped between
+        its evaluation and its export); the run's end exports once more in any case."""
         self.pending = self.reported = True
-        if not cached and self.clock() >= self.next_at:
+        if (not cached or round_ not in self.exported) and self.clock() >= self.next_at:
             self.export(f"round {round_}")
 
     def export(self, what: str) -> None:
@@ -156,6 +164,7 @@ class ResultsDataTracker:
             return
         ended = self.clock()
         self.pending, self.next_at = False, ended + EXPORT_SPACING * (ended - began)
+        self.exported = self._rounds_in_folder()
 
     def close(self) -> None:
         """The run has stopped: export once more, for the rounds skipped and the run's final status."""

@@ -86,19 +86,22 @@ def test_results_data_exports_are_spaced_by_their_cost_and_a_failed_one_only_war
     tracker = ResultsDataTracker(tmp_path / "exp", "four-rooms-tiny", open_store(store, readonly=True),
                                  warnings.append, lambda: now[0])
     row = pd.Series({"success_rate": 1.0})
-    tracker.on_round(1, row, 0.0, True)  # found done (a resume): left for the end
-    assert calls == [] and tracker.pending
-    tracker.on_round(2, row, 0.0, False)  # exported, at t = 0; the next waits until 1 + 10 x 1
-    now[0] = 10.5
-    tracker.on_round(3, row, 0.0, False)
-    assert calls == [0.0] and tracker.pending
+    tracker.on_round(1, row, 0.0, True)  # found done, but not in the folder: exported at t = 0
+    assert calls == [0.0] and not tracker.pending and tracker.exported == {1}
+    now[0] = 11.0  # the next export waits until 1 + 10 x 1
+    tracker.on_round(1, row, 0.0, True)  # found done and in the folder (a resume): nothing to do
+    assert calls == [0.0]
     now[0] = 11.0
+    tracker.on_round(2, row, 0.0, False)  # a new round: exported
+    now[0] = 21.5
+    tracker.on_round(3, row, 0.0, False)  # within 10 x 1 s of the last export's end: skipped
+    assert calls == [0.0, 11.0] and tracker.pending
+    now[0] = 22.0
     tracker.on_round(4, row, 0.0, False)
-    assert calls == [0.0, 11.0] and not tracker.pending
-    tracker.on_round(5, row, 0.0, True)
+    assert calls == [0.0, 11.0, 22.0] and not tracker.pending
     (tmp_path / "exp" / "meta.json").write_text("{damaged")
-    tracker.close()  # the end exports (the skipped round 5, the final status), and fails here
-    assert len(calls) == 3 and tracker.pending
+    tracker.close()  # the end exports (the final status), and fails here
+    assert len(calls) == 4
     assert len(warnings) == 1 and "not exported" in warnings[0] and "bench/export_results.py" in warnings[0]
 
 

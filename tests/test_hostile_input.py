@@ -120,7 +120,7 @@ def test_sigterm_stops_an_inline_run_at_once_and_keeps_finished_jobs(tmp_path):
     signalled = time.time()
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "resume with: avi-orch resume r" in err
+    assert proc.returncode == 130 and "resume with: avi-orch resume r" in err, err
     done = open_store(store).table("jobs", run="r").query("status == 'done'")
     # the job that was running did not run on: nothing finished after the signal (on the job log's own
     # clock, not the test's wall time, which a loaded machine stretches)

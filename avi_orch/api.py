@@ -15,6 +15,7 @@ script again (see ``avi_orch.scheduler``).
 
 from __future__ import annotations
 
+import signal
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from avi_orch.config import check_number
+from avi_orch.executors import interrupts
 from avi_orch.families import FAMILIES
 from avi_orch.families.base import Actor, Problem
 from avi_orch.graph import option_name
@@ -163,7 +165,8 @@ def run(task: Task | str | Path, store: str | Path = "artifacts", *, name: str |
     request = RunRequest(task, result_store, name, workers=workers, force=force,
                          tensorboard=None if tensorboard is None else str(tensorboard),
                          results_data=None if results_data is None else str(results_data))
-    run_name, _ = execute_run(request, print if progress else _quiet)
+    with interrupts(signal.SIGINT):  # Ctrl-C as ever, but not where it would crash numba (executors.interrupt)
+        run_name, _ = execute_run(request, print if progress else _quiet)
     return Run(result_store, run_name)
 
 

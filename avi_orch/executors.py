@@ -5,6 +5,7 @@ coordinator tells which worker ran which job when a worker dies."""
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import multiprocessing as mp
 import multiprocessing.connection
@@ -19,6 +20,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 from avi_orch.stages import JobResult, JobSpec
@@ -69,6 +71,37 @@ def _exit_with(pid: int) -> None:
         os._exit(1)
     select.select([fd], [], [])
     os._exit(1)
+
+
+def interrupt(signum: int, frame: FrameType | None) -> None:
+    """SIGINT and SIGTERM in a process that runs jobs itself (``--workers 0``, the coordinator):
+    ``KeyboardInterrupt``, so the run is marked interrupted and resumes, but never inside
+    ``ctypes.cast``.
+
+    numba unboxes a kernel's ``np.random.Generator`` argument (ARS's normals, the compiled TD3
+    engine) with three calls of ``ctypes.cast``, and it does not check what they return. An
+    exception raised in one crashed the process with SIGSEGV (about 1 in 70 SIGTERMs of an inline
+    ARS run; tests/test_executors.py makes it certain). The signal is sent again a millisecond later,
+    once the cast has returned."""
+    if frame is not None and frame.f_code is getattr(ctypes.cast, "__code__", None):
+        threading.Timer(0.001, os.kill, (os.getpid(), signum)).start()
+        return
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def interrupts(*signums: int) -> Iterator[None]:
+    """``interrupt`` handles ``signums`` for the block, then the handlers before it are back; nothing
+    outside the main thread, where Python runs no signal handler."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, interrupt) for s in signums}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 class InlineExecutor(Executor):

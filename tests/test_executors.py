@@ -39,3 +39,50 @@ def test_a_pool_starts_when_the_fork_server_died_but_was_taken_for_alive(monkeyp
     with process_pool(1) as second:
         assert second.submit(os.getppid).result(timeout=60) != server
     assert looked == [server] and forkserver._forkserver._forkserver_pid != server
+
+
+SIGNAL_IN_CAST = """
+import ctypes, os, signal, sys, time
+import numpy as np
+from avi_orch.executors import interrupt
+from avi_orch.learners.sampling import standard_normal
+
+rng, out = np.random.default_rng(0), np.empty(10)
+standard_normal(rng, out)  # compiled, and its cache checked
+raising = sys.argv[1] == "raising"
+signal.signal(signal.SIGTERM, (lambda s, f: (_ for _ in ()).throw(KeyboardInterrupt())) if raising else interrupt)
+real, sent = ctypes.cast, []
+
+def cast_with_a_signal(obj, typ):  # numba calls ctypes.cast to unbox the Generator: a SIGTERM lands in it
+    if not sent:
+        sent.append(os.kill(os.getpid(), signal.SIGTERM))
+        for _ in range(10_000):  # bytecode, so the handler runs here, inside the cast
+            pass
+    return real(obj, typ)
+
+ctypes.cast = cast_with_a_signal
+try:
+    standard_normal(rng, out)
+    time.sleep(5)  # the signal, sent again, lands here
+    print("no interrupt")
+except KeyboardInterrupt:
+    print("interrupted after the kernel")
+"""
+
+
+def test_a_signal_inside_numbas_generator_unboxing_waits_instead_of_crashing(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "cast.py"
+    script.write_text(SIGNAL_IN_CAST)
+
+    def run(mode):
+        return subprocess.run([sys.executable, str(script), mode], capture_output=True, text=True, timeout=120)
+
+    # what a handler that raises at once does there (the CLI's until 2026-12-24); if numba ever checks
+    # the cast's result, this fails, and executors.interrupt's wait can go
+    crashed = run("raising")
+    assert crashed.returncode == -signal.SIGSEGV, (crashed.returncode, crashed.stdout, crashed.stderr)
+    fixed = run("interrupt")
+    assert fixed.returncode == 0 and fixed.stdout.strip() == "interrupted after the kernel", fixed.stderr

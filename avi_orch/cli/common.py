@@ -13,6 +13,7 @@ import click
 
 from avi_orch.config import check_name, check_number
 from avi_orch.dask_executor import check_dask
+from avi_orch.executors import interrupt
 from avi_orch.families import FAMILIES
 from avi_orch.progress import setup_logging
 from avi_orch.reports import bound_report, evaluation_summary, format_table
@@ -95,10 +96,6 @@ def main(verbose: bool) -> None:
     setup_logging(verbose)
 
 
-def _terminate(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
-
-
 def execute(req: RunRequest, seed: int | None = None, algorithm: str | None = None) -> None:
     """Run a request to completion and print its evaluations (and R-AVI's certificate)."""
     try:
@@ -113,7 +110,8 @@ def execute(req: RunRequest, seed: int | None = None, algorithm: str | None = No
     except TaskError as exc:
         fail(str(exc))
     req.tty = sys.stdout.isatty()
-    signal.signal(signal.SIGTERM, _terminate)
+    for signum in (signal.SIGTERM, signal.SIGINT):  # both stop the run as Ctrl-C does (executors.interrupt)
+        signal.signal(signum, interrupt)
     try:
         req.store.clean_tmp()
         run, evaluations = execute_run(req, click.echo)

@@ -80,7 +80,7 @@ def interrupt(signum: int, frame: FrameType | None) -> None:
 
     numba unboxes a kernel's ``np.random.Generator`` argument (ARS's normals, the compiled TD3
     engine) with three calls of ``ctypes.cast``, and it does not check what they return. An
-    exception raised in one crashed the process with SIGSEGV (about 1 in 70 SIGTERMs of an inline
+    exception raised in one crashed the process with SIGSEGV (2 in 200 SIGTERMs of an inline
     ARS run; tests/test_executors.py makes it certain). The signal is sent again a millisecond later,
     once the cast has returned."""
     if frame is not None and frame.f_code is getattr(ctypes.cast, "__code__", None):

@@ -122,8 +122,8 @@ def check_results_data(folder: str | Path) -> None:
             break
     try:
         check_experiment_folder(path)
-    except ValueError as exc:
-        raise TrackingError(f"--results-data {folder}: {exc}") from None
+    except ValueError as exc:  # the message names the folder
+        raise TrackingError(f"--results-data: {exc}") from None
 
 
 class ResultsDataTracker:

@@ -195,19 +195,28 @@ def check_experiment_folder(folder: str | Path) -> None:
     folder (it has meta.json) whose tables read back. A file, a symbolic link or a folder of other
     files (a home directory, a source tree) is refused, since an export writes its tables there."""
     folder = Path(folder)
+    _check_layout(folder)
+    if (folder / "meta.json").is_file():
+        _read_checked(folder)
+
+
+def _check_layout(folder: Path) -> None:
+    """``check_experiment_folder`` without reading the tables."""
     if folder.is_symlink():
         raise ValueError(f"{folder} is a symbolic link; give the experiment's folder itself")
     if not folder.exists():
         return
     if not folder.is_dir():
         raise ValueError(f"{folder} is a file; give an experiment's folder")
-    if not (folder / "meta.json").is_file():
-        if any(folder.iterdir()):
-            raise ValueError(f"{folder} holds other files and no meta.json, so it is no experiment's folder; "
-                             "give a new folder or an experiment's")
-        return
+    if not (folder / "meta.json").is_file() and any(folder.iterdir()):
+        raise ValueError(f"{folder} holds other files and no meta.json, so it is no experiment's folder; "
+                         "give a new folder or an experiment's")
+
+
+def _read_checked(folder: Path) -> dict[str, Any]:
+    """``read_experiment``, or one ``ValueError`` line saying the folder's tables do not read back."""
     try:
-        read_experiment(folder)
+        return read_experiment(folder)
     except (OSError, ValueError, UnicodeDecodeError) as exc:
         raise ValueError(f"{folder}: its tables do not read back ({exc}); move the folder aside or repair "
                          "it from git") from None
@@ -222,7 +231,7 @@ def export(store: Store, runs: list[str], folder: str | Path, experiment: str | 
     if not runs:
         raise ValueError("no runs to export")
     folder = Path(folder)
-    check_experiment_folder(folder)
+    _check_layout(folder)  # the tables are read once, under the lock
     folder.mkdir(parents=True, exist_ok=True)
     new = store_tables(store, runs)
     with _folder_locked(folder):
@@ -245,7 +254,7 @@ def _folder_locked(folder: Path) -> Iterator[None]:
 
 def _merge(store: Store, runs: list[str], new: dict[str, pd.DataFrame], folder: Path, experiment: str,
            figures: list[dict[str, Any]] | None, repo: str | Path | None) -> None:
-    old = read_experiment(folder)
+    old = _read_checked(folder)
     for name in KEYS:
         kept = old[name][~old[name].run.isin(runs)] if len(old[name]) else old[name]
         frames = [f for f in (kept, new[name]) if len(f)]

@@ -137,6 +137,7 @@ class ResultsDataTracker:
         self.reported = False  # any round at all (the run's end then exports its final status)
         self.next_at = -math.inf  # the clock time before which an export is skipped
         self.exported = self._rounds_in_folder()  # a resume's found rounds that need no export
+        self.seen: set[int] = set()  # the rounds reported so far, all in the store
 
     def _rounds_in_folder(self) -> set[int]:
         from avi_orch.results_data import read_experiment
@@ -148,6 +149,7 @@ class ResultsDataTracker:
         """A round found done (a resume) is exported only if the folder lacks it (a run stopped between
         its evaluation and its export); the run's end exports once more in any case."""
         self.pending = self.reported = True
+        self.seen.add(round_)
         if (not cached or round_ not in self.exported) and self.clock() >= self.next_at:
             self.export(f"round {round_}")
 
@@ -164,7 +166,7 @@ class ResultsDataTracker:
             return
         ended = self.clock()
         self.pending, self.next_at = False, ended + EXPORT_SPACING * (ended - began)
-        self.exported = self._rounds_in_folder()
+        self.exported |= self.seen  # an export writes every round the store has
 
     def close(self) -> None:
         """The run has stopped: export once more, for the rounds skipped and the run's final status."""

@@ -6,7 +6,9 @@ An experiment's folder (``docs/results/data/<experiment>/``) holds
 * ``evaluations.csv``: the evaluations table (docs/TABLES.md) of its runs, with each run's task,
   algorithm and seed; one row per run and round (``iteration``);
 * ``training.csv``: the training table summarised per run, round and edge (ARS iterations or TD3
-  episodes, samples, the last and best success, the last distance), never per iteration;
+  episodes, samples, the last and best success, the last distance, their means over the last
+  ``RECENT`` rows), never per iteration, with the ADP's estimate of the option that round where there
+  is one (``p_reach``: P̂ of entering the target, discounted by steps; ``estimate_success``);
 * ``runs.csv``: run, task, seed, algorithm, status, task_hash, created, options_from;
 * ``meta.json``: per run, the code that exported it (git commit, dirty tree, date, machine); per
   task, its resolved settings and stored TOML text; and the figures the experiment draws.
@@ -43,9 +45,10 @@ FIRST = {  # leading columns of each file, in this order; the others follow sort
     "evaluations": ["run", "task", "algorithm", "seed", "iteration", "samples", "success_rate",
                     "discounted_return", "wall_seconds"],
     "training": ["run", "round", "edge", "iterations", "episodes", "samples", "success_last", "success_best",
-                 "distance_last"],
+                 "distance_last", "success_recent", "distance_recent", "p_reach", "estimate_success"],
     "runs": ["run", "task", "seed", "algorithm", "status", "task_hash", "created", "options_from"],
 }
+RECENT = 50  # the training rows (TD3 episodes, ARS iterations) that ``*_recent`` average: the report's window
 STRINGS = ["run", "task", "algorithm", "edge", "plan", "status", "task_hash", "created", "options_from"]
 DEFAULT_FIGURES: list[dict[str, str]] = [
     {"file": f"{{experiment}}-{y}{'-minutes' if x == 'minutes' else ''}.png", "x": x, "y": y}
@@ -94,7 +97,9 @@ def store_tables(store: Store, runs: list[str]) -> dict[str, pd.DataFrame]:
     for col in ("task", "algorithm", "seed"):
         ev[col] = ev.run.map(by_run[col])
     training = table(store, "training")
-    return {"evaluations": ev, "training": training_summary(training[training.run.isin(runs)]), "runs": runs_df}
+    summary = training_summary(training[training.run.isin(runs)])
+    adp = table(store, "adp")
+    return {"evaluations": ev, "training": with_estimates(summary, adp[adp.run.isin(runs)]), "runs": runs_df}
 
 
 def training_summary(training: pd.DataFrame) -> pd.DataFrame:
@@ -116,12 +121,27 @@ def training_summary(training: pd.DataFrame) -> pd.DataFrame:
             row["samples"] = int(parts.sum())
         order = [c for c in (chunk, "iteration" if ars else "episode") if c and c in g]
         last = g.sort_values(order).iloc[-1] if order else g.iloc[-1]
+        recent = (g.sort_values(order) if order else g).tail(RECENT)
         if "success" in g:
             row["success_last"], row["success_best"] = float(last["success"]), float(g["success"].max())
+            row["success_recent"] = float(recent["success"].mean())
         if "distance" in g:
-            row["distance_last"] = float(last["distance"])
+            row["distance_last"], row["distance_recent"] = float(last["distance"]), float(recent["distance"].mean())
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def with_estimates(summary: pd.DataFrame, adp: pd.DataFrame) -> pd.DataFrame:
+    """``summary`` with each option's ADP estimate of its round (A-AVI's ``adp`` table): ``p_reach``, the
+    P̂ of its target (discounted by steps), and ``estimate_success``, its success in those rollouts."""
+    if summary.empty or adp.empty or "probability" not in adp or adp.probability.isna().all():
+        return summary
+    reach = adp.assign(p_reach=adp.probability.where(adp.successor == adp.target, 0.0),
+                       edge=adp.source + "->" + adp.target, round=adp.iteration.astype(int),
+                       estimate_success=adp["success"] if "success" in adp else np.nan)
+    per_option = reach.groupby(["run", "round", "edge"], sort=False).agg(
+        p_reach=("p_reach", "sum"), estimate_success=("estimate_success", "first")).reset_index()
+    return summary.merge(per_option, on=["run", "round", "edge"], how="left")
 
 
 def _ordered(df: pd.DataFrame, name: str) -> pd.DataFrame:

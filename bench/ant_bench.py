@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
@@ -281,6 +282,39 @@ def report(store, run: str, estimate_rollouts: int = 50) -> None:
                       f"last 10k {-rew[-10_000:].mean():.2f}")
 
 
+def report_data(folder: Path, run: str) -> None:
+    """The per-round table of RUN from an experiment folder (the committed CSVs; no store), as docs/RESULTS.md
+    prints it: each option cell is P̂ / success of the last 50 training episodes / their mean final
+    distance to the target's centre / counted steps trained that round."""
+    from avi_orch.results_data import read_experiment
+
+    data = read_experiment(folder)
+    ev, tr = data["evaluations"], data["training"]
+    ev, tr = ev[ev.run == run], tr[tr.run == run]
+    if ev.empty:
+        sys.exit(f"ant_bench: error: --report {run}: no such run in {folder}; give one of "
+                 f"{', '.join(sorted(set(data['evaluations'].run)))}")
+    plan = str(ev.plan.dropna().iloc[-1]).split(" -> ") if ev.plan.notna().any() else []
+    on_plan = [f"{a}->{b}" for a, b in itertools.pairwise(plan)]
+    edges = [e for e in on_plan if e in set(tr.edge)] + [e for e in dict.fromkeys(tr.edge) if e not in on_plan]
+    print("| round | samples | wall | task success | " + " | ".join(e.replace("->", " → ") for e in edges) + " |")
+    print("|---" * (4 + len(edges)) + "|")
+    for _, row in ev.sort_values("iteration").iterrows():
+        cells = []
+        for edge in edges:
+            o = tr[(tr["round"] == row.iteration) & (tr.edge == edge)]
+            if o.empty:
+                cells.append("—")
+                continue
+            o = o.iloc[0]
+            reach = f"{o.p_reach:.3f}" if "p_reach" in o and o.p_reach == o.p_reach else "n/a"
+            cells.append(f"{reach} / {o.success_recent:.2f} / {o.distance_recent:.2f} / {int(o.samples):,}"
+                         if "success_recent" in o and o.success_recent == o.success_recent else
+                         f"{reach} / ? / ? / {int(o.samples):,}")
+        print(f"| {int(row.iteration)} | {int(row.samples):,} | {row.wall_seconds:,.0f} s | {row.success_rate:.3f} | "
+              + " | ".join(cells) + " |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=1)
@@ -291,7 +325,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--no-throughput", action="store_true")
     parser.add_argument("--no-train", action="store_true")
-    parser.add_argument("--report", metavar="RUN", help="only print the per-round report of RUN from --store")
+    parser.add_argument("--report", metavar="RUN", help="only print the per-round report of RUN from --store "
+                        "(or, with --data, its Markdown table from an experiment folder)")
+    parser.add_argument("--data", type=Path, metavar="DIR", help="with --report: read the run from this experiment "
+                        "folder's CSVs instead of a store, e.g. docs/results/data/antmaze-aavi-seeds")
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                         help="a task setting over the task file, e.g. avi.stop_success=0.8 (repeatable)")
     parser.add_argument("--name", help="run name (default: the task file's stem and STEPS, e.g. ant-maze-100000)")
@@ -303,6 +340,12 @@ def main() -> None:
                         help="export the run into this experiment folder after each round, e.g. "
                              "docs/results/data/antmaze-aavi-seeds")
     args = parser.parse_args()
+    if args.report and args.data:
+        if not (args.data / "evaluations.csv").is_file():
+            sys.exit(f"ant_bench: error: --data {args.data}: not an experiment folder (no evaluations.csv); give "
+                     "one under docs/results/data")
+        report_data(args.data, args.report)
+        return
     if args.report:
         from avi_orch import open_store
 

@@ -19,7 +19,7 @@ from click.testing import CliRunner
 from avi_orch import open_store
 from avi_orch.cli import main
 from avi_orch.figures import curve_data, curves_of
-from avi_orch.results_data import check_figure, export, labelled, read_experiment, redraw, select_runs
+from avi_orch.results_data import RECENT, check_figure, export, labelled, read_experiment, redraw, select_runs
 
 from .conftest import JOBS
 
@@ -73,6 +73,19 @@ def test_exported_csvs_are_the_store_tables(tiny_store: Path, tmp_path: Path) ->
     summary = data["training"]
     assert len(summary) == 2 * 2 * 3  # runs × rounds × edges, not one row per iteration
     pd.testing.assert_frame_equal(summary[want.columns], want, check_dtype=False, rtol=1e-10)
+    recent = tr.sort_values("iteration").groupby(["run", "round", "edge"]).tail(RECENT).groupby(
+        ["run", "round", "edge"]).agg(success_recent=("success", "mean"), distance_recent=("distance", "mean"))
+    pd.testing.assert_frame_equal(summary.set_index(["run", "round", "edge"])[recent.columns], recent,
+                                  check_dtype=False, rtol=1e-10)
+    adp = store.table("adp")
+    adp = adp[adp.run.isin(RUNS)]
+    for _, row in summary.iterrows():  # P̂ of entering the option's target, from the round's ADP table
+        source, target = row.edge.split("->")
+        rows = adp[(adp.run == row.run) & (adp.iteration == row["round"]) & (adp.source == source)
+                   & (adp.target == target)]
+        assert len(rows) and row.p_reach == pytest.approx(rows.probability[rows.successor == target].sum())
+        assert row.estimate_success == pytest.approx(rows.success.iloc[0])
+    assert summary.p_reach.gt(0).any() and summary.p_reach.lt(summary.estimate_success + 1e-12).all()
 
     runs = data["runs"].set_index("run")
     for run in RUNS:
@@ -173,3 +186,22 @@ def test_a_figure_with_other_experiments_draws_their_curves_beside_its_own(tiny_
                       (["nowhere"], "with 'nowhere': no experiment there")):
         with pytest.raises(ValueError, match=re.escape(says)):
             check_figure(data / "mine", {"file": "f.png", "with": bad})
+
+
+def test_the_per_option_table_is_printed_from_the_committed_csvs(tiny_store: Path, tmp_path: Path) -> None:
+    store = open_store(tiny_store, readonly=True)
+    folder = export(store, RUNS, tmp_path / "tiny")
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "ant_bench.py"), "--report", RUNS[0], "--data",
+                          str(folder)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    data = read_experiment(folder)
+    ev, tr = data["evaluations"], data["training"]
+    o = tr[(tr.run == RUNS[0]) & (tr["round"] == 2)].iloc[0]
+    row = ev[(ev.run == RUNS[0]) & (ev.iteration == 2)].iloc[0]
+    cell = f"{o.p_reach:.3f} / {o.success_recent:.2f} / {o.distance_recent:.2f} / {int(o.samples):,}"
+    line = next(x for x in out.stdout.splitlines() if x.startswith("| 2 |"))
+    assert line.startswith(f"| 2 | {int(row.samples):,} | {row.wall_seconds:,.0f} s | {row.success_rate:.3f} |")
+    assert cell in line and line.count(" | ") == 3 + tr.edge.nunique()
+    missing = subprocess.run([sys.executable, str(ROOT / "bench" / "ant_bench.py"), "--report", "nope", "--data",
+                              str(folder)], capture_output=True, text=True, timeout=120)
+    assert missing.returncode != 0 and "no such run" in missing.stderr and "Traceback" not in missing.stderr

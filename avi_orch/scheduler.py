@@ -43,6 +43,7 @@ from avi_orch.store import PRUNED, Store, StoreError
 from avi_orch.store.payloads import NO_SPACE
 
 log = logging.getLogger("avi_orch")
+CLOCK_EVERY = 30.0  # seconds between the records of the run's wall clock (``Store.record_elapsed``)
 
 
 def _finished(fut: Future) -> JobResult | None:
@@ -113,9 +114,17 @@ class Scheduler:
         self.slots = slots
         self._deaths: WorkerDeaths | None = None  # the current process pool's dead workers, once it broke
         self._queued: dict[str, float] = {}  # key -> when its current attempt was handed to the executor
+        self._clock_at = time.monotonic()  # when the run's wall clock was last recorded
 
     def wall(self) -> float:
         return time.time() - self.t0
+
+    def record_clock(self) -> None:
+        """Record the run's wall clock, so a resume counts the time of jobs it interrupts (best effort:
+        on a failed write a resume counts from the run's last output, as before)."""
+        self._clock_at = time.monotonic()
+        with contextlib.suppress(StoreError):
+            self.store.record_elapsed(self.run, self.wall())
 
     def wall_of(self, key: str) -> float:
         """The run's wall clock when the artifact ``key`` was first made or found (from the store)."""
@@ -139,6 +148,7 @@ class Scheduler:
             self.executor.shutdown(wait=True, cancel_futures=cancel)
         self.executor = None
         self.state_file.unlink(missing_ok=True)
+        self.record_clock()
 
     def _record(self, spec: JobSpec, result: JobResult | None, status: str, error: str = "",
                 start: float | None = None, pid: int | None = None) -> None:
@@ -244,6 +254,8 @@ class Scheduler:
                     if spec.key not in started and fut.running():
                         started[spec.key] = now
                 self._poll_progress(futures.values(), len(outcomes), len(order))
+                if time.monotonic() - self._clock_at >= CLOCK_EVERY:
+                    self.record_clock()
                 if not done and self.job_timeout:
                     late = [sp for f, sp in futures.items() if now - started.get(sp.key, now) > self.job_timeout]
                     if late:

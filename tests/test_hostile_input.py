@@ -130,6 +130,26 @@ def test_sigterm_stops_an_inline_run_at_once_and_keeps_finished_jobs(tmp_path):
         assert open_store(store).verified(key) is not None
 
 
+def test_an_interrupted_jobs_time_counts_in_the_resumed_runs_wall_clock(tmp_path):
+    store = tmp_path / "s"
+    proc = subprocess.Popen(cli("run", slow_task(tmp_path, 3000), "--store", store, "--name", "r", "--workers", "0"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    wait_for(lambda: len(job_files(store, "r", "train")) >= 1, proc)
+    time.sleep(3.0)  # into the next jobs, which the signal interrupts
+    signalled = time.time()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    s = open_store(store)
+    last_output = float(s.run_refs("r").wall_seconds.max())
+    created = float(s.run_info("r")["created"])
+    # a resume's clock goes on from the signal, not from the run's last output (as it did before clock.json)
+    assert signalled - created - 1.5 <= s.elapsed("r") <= time.time() - created
+    assert s.elapsed("r") > last_output
+    (store / "runs" / "r" / "clock.json").write_text("{damaged")
+    assert open_store(store).elapsed("r") == pytest.approx(last_output)  # ignored, never an error
+
+
 def test_a_planted_pickle_is_one_line_and_quarantined(finished, tmp_path):
     import hashlib
     import shutil

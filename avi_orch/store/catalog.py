@@ -8,6 +8,7 @@ Layout under the store root (default ``artifacts/``)::
     runs/<run>/task.toml        the task the run was started with
     runs/<run>/run.json         the run's catalog row (less the task)
     runs/<run>/refs.jsonl       the run's refs, one line each time one is made or changes
+    runs/<run>/clock.json       the run's wall clock, recorded as it runs (a resume goes on from it)
     runs/<run>/jobs/*.parquet   the job log, one file per execution attempt
     tmp/                        half-written files (cleaned on open)
     quarantine/                 artifacts that failed their checksum
@@ -32,6 +33,7 @@ import functools
 import io
 import json
 import logging
+import math
 import os
 import sqlite3
 import time
@@ -447,9 +449,23 @@ class Store:
         return pd.read_sql_query("SELECT * FROM refs WHERE run=? ORDER BY round, stage, edge", self.db,
                                  params=(run,))
 
+    def record_elapsed(self, run: str, seconds: float) -> None:
+        """The run's wall clock so far, written by its coordinator every ``CLOCK_EVERY`` seconds, so a
+        resume goes on from there: the time spent on a job that was interrupted counts, as its
+        checkpoints' progress does, and not only the time up to the run's last output."""
+        self.objects.write_json(f"runs/{run}/clock.json", {"elapsed": round(float(seconds), 3)})
+
     def elapsed(self, run: str) -> float:
+        """The run's wall clock at its last output or its last recorded clock, whichever is later (a
+        missing or damaged ``clock.json`` is ignored: it only costs the time since the last output)."""
         row = self.db.execute("SELECT MAX(wall_seconds) FROM refs WHERE run=?", (run,)).fetchone()
-        return float(row[0] or 0.0)
+        refs = float(row[0] or 0.0)
+        clock = f"runs/{run}/clock.json"
+        try:
+            recorded = float(json.loads(self.objects.read(clock))["elapsed"]) if self.objects.exists(clock) else 0.0
+        except (StoreError, OSError, ValueError, KeyError, TypeError):
+            recorded = 0.0
+        return max(refs, recorded) if math.isfinite(recorded) else refs
 
     def log_job(self, run: str, record: dict[str, Any]) -> None:
         """Append one execution attempt to the run's job log (one Parquet file, atomically)."""

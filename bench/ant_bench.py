@@ -286,10 +286,25 @@ def report_data(folder: Path, run: str) -> None:
     """The per-round table of RUN from an experiment folder (the committed CSVs; no store), as docs/RESULTS.md
     prints it: each option cell is P̂ / success of the last 50 training episodes / their mean final
     distance to the target's centre / counted steps trained that round."""
+    import pandas as pd
+
     from avi_orch.results_data import read_experiment
 
-    data = read_experiment(folder)
+    try:
+        data = read_experiment(folder)
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        sys.exit(f"ant_bench: error: --data {folder}: its tables do not read back ({exc}); repair the folder "
+                 "from git or export it again")
     ev, tr = data["evaluations"], data["training"]
+    needed = {"evaluations": ("run", "iteration", "samples", "success_rate", "wall_seconds", "plan"),
+              "training": ("run", "round", "edge", "samples")}
+    for name, columns in needed.items():
+        missing = [c for c in columns if c not in data[name]]
+        if missing and not (name == "training" and data[name].empty):
+            sys.exit(f"ant_bench: error: --data {folder}: {name}.csv lacks {', '.join(missing)}; it is not an "
+                     "export of bench/export_results.py (repair it from git or export it again)")
+    if tr.empty:
+        tr = pd.DataFrame(columns=list(needed["training"]))
     ev, tr = ev[ev.run == run], tr[tr.run == run]
     if ev.empty:
         sys.exit(f"ant_bench: error: --report {run}: no such run in {folder}; give one of "
@@ -297,7 +312,8 @@ def report_data(folder: Path, run: str) -> None:
     plan = str(ev.plan.dropna().iloc[-1]).split(" -> ") if ev.plan.notna().any() else []
     on_plan = [f"{a}->{b}" for a, b in itertools.pairwise(plan)]
     edges = [e for e in on_plan if e in set(tr.edge)] + [e for e in dict.fromkeys(tr.edge) if e not in on_plan]
-    print("| round | samples | wall | task success | " + " | ".join(e.replace("->", " → ") for e in edges) + " |")
+    print("| " + " | ".join(["round", "samples", "wall", "task success", *(e.replace("->", " → ") for e in edges)])
+          + " |")
     print("|---" * (4 + len(edges)) + "|")
     for _, row in ev.sort_values("iteration").iterrows():
         cells = []
@@ -311,8 +327,8 @@ def report_data(folder: Path, run: str) -> None:
             cells.append(f"{reach} / {o.success_recent:.2f} / {o.distance_recent:.2f} / {int(o.samples):,}"
                          if "success_recent" in o and o.success_recent == o.success_recent else
                          f"{reach} / ? / ? / {int(o.samples):,}")
-        print(f"| {int(row.iteration)} | {int(row.samples):,} | {row.wall_seconds:,.0f} s | {row.success_rate:.3f} | "
-              + " | ".join(cells) + " |")
+        print("| " + " | ".join([str(int(row.iteration)), f"{int(row.samples):,}", f"{row.wall_seconds:,.0f} s",
+                                 f"{row.success_rate:.3f}", *cells]) + " |")
 
 
 def main() -> None:

@@ -120,8 +120,8 @@ def training_summary(training: pd.DataFrame) -> pd.DataFrame:
             parts = g.groupby(chunk)[count].max() if chunk and g[chunk].notna().any() else g[count].iloc[-1:]
             row["samples"] = int(parts.sum())
         order = [c for c in (chunk, "iteration" if ars else "episode") if c and c in g]
-        last = g.sort_values(order).iloc[-1] if order else g.iloc[-1]
-        recent = (g.sort_values(order) if order else g).tail(RECENT)
+        g = g.sort_values(order) if order else g
+        last, recent = g.iloc[-1], g.tail(RECENT)
         if "success" in g:
             row["success_last"], row["success_best"] = float(last["success"]), float(g["success"].max())
             row["success_recent"] = float(recent["success"].mean())
@@ -217,7 +217,7 @@ def check_experiment_folder(folder: str | Path) -> None:
     folder = Path(folder)
     _check_layout(folder)
     if (folder / "meta.json").is_file():
-        _read_checked(folder)
+        read_checked(folder)
 
 
 def _check_layout(folder: Path) -> None:
@@ -233,7 +233,7 @@ def _check_layout(folder: Path) -> None:
                          "give a new folder or an experiment's")
 
 
-def _read_checked(folder: Path) -> dict[str, Any]:
+def read_checked(folder: Path) -> dict[str, Any]:
     """``read_experiment``, or one ``ValueError`` line saying the folder's tables do not read back."""
     try:
         return read_experiment(folder)
@@ -274,7 +274,7 @@ def _folder_locked(folder: Path) -> Iterator[None]:
 
 def _merge(store: Store, runs: list[str], new: dict[str, pd.DataFrame], folder: Path, experiment: str,
            figures: list[dict[str, Any]] | None, repo: str | Path | None) -> None:
-    old = _read_checked(folder)
+    old = read_checked(folder)
     for name in KEYS:
         kept = old[name][~old[name].run.isin(runs)] if len(old[name]) else old[name]
         frames = [f for f in (kept, new[name]) if len(f)]

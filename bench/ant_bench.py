@@ -288,14 +288,12 @@ def report_data(folder: Path, run: str) -> None:
     distance to the target's centre / counted steps trained that round."""
     import pandas as pd
 
-    from avi_orch.results_data import read_experiment
+    from avi_orch.results_data import read_checked
 
     try:
-        data = read_experiment(folder)
-    except (OSError, ValueError, UnicodeDecodeError) as exc:
-        sys.exit(f"ant_bench: error: --data {folder}: its tables do not read back ({exc}); repair the folder "
-                 "from git or export it again")
-    ev, tr = data["evaluations"], data["training"]
+        data = read_checked(folder)
+    except ValueError as exc:
+        sys.exit(f"ant_bench: error: --data {exc}")
     needed = {"evaluations": ("run", "iteration", "samples", "success_rate", "wall_seconds", "plan"),
               "training": ("run", "round", "edge", "samples")}
     for name, columns in needed.items():
@@ -303,8 +301,9 @@ def report_data(folder: Path, run: str) -> None:
         if missing and not (name == "training" and data[name].empty):
             sys.exit(f"ant_bench: error: --data {folder}: {name}.csv lacks {', '.join(missing)}; it is not an "
                      "export of bench/export_results.py (repair it from git or export it again)")
-    if tr.empty:
-        tr = pd.DataFrame(columns=list(needed["training"]))
+    ev = data["evaluations"]
+    # older exports lack the last-50 and P̂ columns: they print as '?' and 'n/a'
+    tr = data["training"].reindex(columns=[*needed["training"], "success_recent", "distance_recent", "p_reach"])
     ev, tr = ev[ev.run == run], tr[tr.run == run]
     if ev.empty:
         sys.exit(f"ant_bench: error: --report {run}: no such run in {folder}; give one of "
@@ -312,6 +311,10 @@ def report_data(folder: Path, run: str) -> None:
     plan = str(ev.plan.dropna().iloc[-1]).split(" -> ") if ev.plan.notna().any() else []
     on_plan = [f"{a}->{b}" for a, b in itertools.pairwise(plan)]
     edges = [e for e in on_plan if e in set(tr.edge)] + [e for e in dict.fromkeys(tr.edge) if e not in on_plan]
+
+    def number(value: float, spec: str, missing: str = "?") -> str:
+        return format(value, spec) if pd.notna(value) else missing
+
     print("| " + " | ".join(["round", "samples", "wall", "task success", *(e.replace("->", " → ") for e in edges)])
           + " |")
     print("|---" * (4 + len(edges)) + "|")
@@ -319,14 +322,9 @@ def report_data(folder: Path, run: str) -> None:
         cells = []
         for edge in edges:
             o = tr[(tr["round"] == row.iteration) & (tr.edge == edge)]
-            if o.empty:
-                cells.append("—")
-                continue
-            o = o.iloc[0]
-            reach = f"{o.p_reach:.3f}" if "p_reach" in o and o.p_reach == o.p_reach else "n/a"
-            cells.append(f"{reach} / {o.success_recent:.2f} / {o.distance_recent:.2f} / {int(o.samples):,}"
-                         if "success_recent" in o and o.success_recent == o.success_recent else
-                         f"{reach} / ? / ? / {int(o.samples):,}")
+            cells.append("—" if o.empty else " / ".join([
+                number(o.p_reach.iloc[0], ".3f", "n/a"), number(o.success_recent.iloc[0], ".2f"),
+                number(o.distance_recent.iloc[0], ".2f"), f"{int(o.samples.iloc[0]):,}"]))
         print("| " + " | ".join([str(int(row.iteration)), f"{int(row.samples):,}", f"{row.wall_seconds:,.0f} s",
                                  f"{row.success_rate:.3f}", *cells]) + " |")
 
@@ -356,6 +354,8 @@ def main() -> None:
                         help="export the run into this experiment folder after each round, e.g. "
                              "docs/results/data/antmaze-aavi-seeds")
     args = parser.parse_args()
+    if args.data and not args.report:
+        parser.error("--data goes with --report RUN: it prints a run's table from an experiment folder")
     if args.report and args.data:
         if not (args.data / "evaluations.csv").is_file():
             sys.exit(f"ant_bench: error: --data {args.data}: not an experiment folder (no evaluations.csv); give "

@@ -205,3 +205,9 @@ def test_the_per_option_table_is_printed_from_the_committed_csvs(tiny_store: Pat
     missing = subprocess.run([sys.executable, str(ROOT / "bench" / "ant_bench.py"), "--report", "nope", "--data",
                               str(folder)], capture_output=True, text=True, timeout=120)
     assert missing.returncode != 0 and "no such run" in missing.stderr and "Traceback" not in missing.stderr
+    # `--report RUN | head -0`: the reader is gone before the table is written; no traceback
+    closed = subprocess.Popen([sys.executable, str(ROOT / "bench" / "ant_bench.py"), "--report", RUNS[0], "--data",
+                               str(folder)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    closed.stdout.close()
+    _, err = closed.communicate(timeout=120)
+    assert closed.returncode == 1 and err == "", err

@@ -213,7 +213,8 @@ def train(rounds: int, steps: int | None, store_root: str, workers: int, setting
     run = name or f"{task_file.stem.replace('_', '-')}-{steps}"
     store = open_store(store_root, create=True)
     print(f"{task_file.name}: up to {rounds} rounds x {steps:,} TD3 steps per option (paper: 50 x 100,000), {workers} "
-          f"workers, until success >= {until} or {wall_budget:g} s of wall; settings {settings}; run {run}")
+          f"worker{'s' * (workers != 1)}, until success >= {until} or {wall_budget:g} s of wall; settings {settings}; "
+          f"run {run}")
     with run_lock(store, run):  # as `avi-orch run`: `avi-orch runs` and `status` see it running
         for r in range(1, rounds + 1):
             document = apply_overrides(tomllib.loads(task_file.read_text()), [f"avi.rounds={r}", *settings])

@@ -39,15 +39,18 @@ from avi_orch.task import WHOLE_TASK, Task, parse_task
 class HierarchicalPolicy:
     """A round's plan of options as one policy acting in the task's Gymnasium env, by the rule of the
     evaluation stage: inside a region where the plan chooses an option it switches to that option;
-    between regions it keeps its current one (before the first region: no move). It remembers the
-    current option between calls, so call ``reset()`` at the start of each episode."""
+    between regions it keeps its current one (before the first region: no move). With the task's
+    ``evaluation.clock = "option"`` an option observes the steps since its region took over, as the
+    evaluation stage gives it (Q23). It remembers the current option and the steps between calls, so
+    call ``reset()`` at the start of each episode."""
 
     def __init__(self, task: Task, problem: Problem, actors: list[Actor], plan: pd.DataFrame, round_: int) -> None:
         self.task, self.problem, self.actors, self.round = task, problem, actors, round_
         self.choice = option_choice(problem, plan)
         self.path = [problem.regions.names[q] for q in
                      plan_path(plan["option"].to_numpy(), problem.edges, problem.regions.initial)]
-        self.current = -1
+        self.option_clock = task.evaluation.clock == "option"
+        self.reset()
 
     @property
     def option(self) -> str | None:
@@ -58,7 +61,7 @@ class HierarchicalPolicy:
         return option_name(self.problem.regions.names, q, t)
 
     def reset(self) -> None:
-        self.current = -1
+        self.current, self.owner, self.steps, self.since = -1, -1, 0, 0
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """The action for one observation of the env."""
@@ -68,9 +71,13 @@ class HierarchicalPolicy:
         region = int(self.problem.regions.locate(self.problem.obs_position(obs[None]))[0])
         if region >= 0 and self.choice[region] >= 0:
             self.current = int(self.choice[region])
+            if region != self.owner:
+                self.owner, self.since = region, self.steps
+        self.steps += 1
         if self.current < 0:
             return np.zeros(self.problem.act_dim)
-        return np.asarray(self.actors[self.current](obs[None]), dtype=np.float64)[0]
+        seen = self.problem.reclock(obs[None], self.steps - 1 - self.since) if self.option_clock else obs[None]
+        return np.asarray(self.actors[self.current](seen), dtype=np.float64)[0]
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[np.ndarray, None]:

@@ -304,7 +304,8 @@ def show_map(store: Store, run: str, out: str | Path, iteration: int | None = No
         if policy is not None:
             rng = np.random.default_rng(seed)
             starts = problem.initial_starts(problem.regions.initial, trajectories, rng)
-            ro = problem.task_rollouts(policy.actors, policy.choice, starts, rng, record=True)
+            ro = problem.task_rollouts(policy.actors, policy.choice, starts, rng, record=True,
+                                       option_clock=policy.option_clock)
             paths = [ro.trajectories[: ro.steps[k] + 1, k] for k in range(trajectories)]
     for k, path in enumerate(paths):
         ax.plot(path[:, 0], path[:, 1], lw=0.9, color="tab:cyan", alpha=0.9,

@@ -145,7 +145,8 @@ class AAVI:
 
     def evaluation(self, plan: JobSpec, policies: list[str], samples: int, i: int) -> JobSpec:
         """Stage 5: the final task under the plan; ``samples`` counts every sample up to round i."""
-        return self.spec("evaluate", {"episodes": self.task.evaluation.episodes, "samples": samples, "round": i},
+        return self.spec("evaluate", {"episodes": self.task.evaluation.episodes, "clock": self.task.evaluation.clock,
+                                     "samples": samples, "round": i},
                          {"plan": plan.key, "policies": policies}, "", i)
 
     def report(self, evaluation: JobSpec, rounds: int, cached: bool) -> None:

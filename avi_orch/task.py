@@ -117,6 +117,10 @@ class RAVIConfig:
 class EvalConfig:
     episodes: int = setting(500, "Final-task episodes per evaluation (own seeded stream, not counted).", gt=0,
                             le=MAX_ROLLOUTS)
+    clock: str = setting("option", "The time an option observes in the final task (the ant's 0.001·t): "
+                                   "`\"option\"`, the steps since it took over, as in its training and "
+                                   "estimation (fixes Q23); `\"episode\"`, the steps since the episode began "
+                                   "(the reference).", choices=("option", "episode"))
 
 
 @dataclass

@@ -31,6 +31,7 @@ SCALING = 8.0
 WALL_HEIGHT = 4.0
 TIMESTEP = 0.02
 FRAME_SKIP = 5  # control period 0.1 s
+CLOCK = 0.001  # the observation's last entry is CLOCK·t, t the steps since the episode began
 
 
 @dataclass(frozen=True)
@@ -192,7 +193,7 @@ class AntBatch:
     def obs(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
         n, q0, v0 = self.n_block, 1, 1 + self.nq
         t = np.broadcast_to(np.asarray(t, dtype=float), (len(state),))
-        return np.concatenate([state[:, q0:q0 + 15 + n], state[:, v0:v0 + 14 + n], 0.001 * t[:, None]], axis=1)
+        return np.concatenate([state[:, q0:q0 + 15 + n], state[:, v0:v0 + 14 + n], CLOCK * t[:, None]], axis=1)
 
     @staticmethod
     def xy(state: np.ndarray) -> np.ndarray:
@@ -250,7 +251,7 @@ class AntMazeEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         q, v, n = self.data.qpos, self.data.qvel, self.n_block
-        return np.concatenate([q[:15 + n], v[:14 + n], [0.001 * self._t]])
+        return np.concatenate([q[:15 + n], v[:14 + n], [CLOCK * self._t]])
 
     def _in_goal(self) -> bool:
         xy = self.data.qpos[:2]

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from avi_orch.config import ConfigError, build, check_keys, setting, shown
-from avi_orch.envs.ant import ANT_EDGES, MAZES, AntBatch, ant_regions, observation_dim, sample_start
+from avi_orch.envs.ant import ANT_EDGES, CLOCK, MAZES, AntBatch, ant_regions, observation_dim, sample_start
 from avi_orch.families.base import (
     EdgeMDP,
     EnvSection,
@@ -77,6 +77,11 @@ class AntProblem(Problem):
 
     def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
         return self.batch.obs(state, t)
+
+    def reclock(self, obs: np.ndarray, t: np.ndarray | int) -> np.ndarray:
+        out = np.array(obs, dtype=float)  # a copy: the caller's observation stays as the env gave it
+        out[..., -1] = CLOCK * np.asarray(t)
+        return out
 
     def sim_position(self, state: np.ndarray) -> np.ndarray:
         return self.batch.xy(state)

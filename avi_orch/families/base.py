@@ -170,6 +170,12 @@ class Problem(ABC):
     def sim_observe(self, state: np.ndarray, t: np.ndarray | int) -> np.ndarray:
         """What a policy observes of the states after ``t`` steps."""
 
+    def reclock(self, obs: np.ndarray, t: np.ndarray | int) -> np.ndarray:
+        """``obs`` (rows of observations) as seen ``t`` steps into an episode: what
+        ``sim_observe(state, t)`` gives for the state ``obs`` shows. A family whose observation holds no
+        time returns ``obs`` unchanged."""
+        return obs
+
     @abstractmethod
     def sim_position(self, state: np.ndarray) -> np.ndarray:
         """The states' (x, y): what regions and reach goals are made of."""
@@ -187,11 +193,13 @@ class Problem(ABC):
         return rollouts.option_rollouts(self, source, target, actor, starts, rng, keep_visited, include_final)
 
     def task_rollouts(self, actors: list[Actor], choice: np.ndarray, starts: np.ndarray,
-                      rng: np.random.Generator, record: bool = False) -> TaskRollouts:
-        """The hierarchical policy: ``choice[q]`` indexes ``actors`` for region q's option (-1: none)."""
+                      rng: np.random.Generator, record: bool = False, option_clock: bool = True) -> TaskRollouts:
+        """The hierarchical policy: ``choice[q]`` indexes ``actors`` for region q's option (-1: none).
+        ``option_clock``: each option observes the steps since it took over, as in its training (Q23);
+        else the steps since the episode began (the reference)."""
         from avi_orch.families import rollouts
 
-        return rollouts.task_rollouts(self, actors, choice, starts, rng, record)
+        return rollouts.task_rollouts(self, actors, choice, starts, rng, record, option_clock)
 
     def edge_env(self, source: int, target: int, penalty: float = 0.0) -> EdgeMDP:
         """Edge source → target's training MDP, one transition at a time; ``penalty`` weighs the

@@ -100,24 +100,30 @@ def option_rollouts(problem: Problem, source: int, target: int, actor: Actor, st
 
 
 def task_rollouts(problem: Problem, actors: list[Actor], choice: np.ndarray, starts: np.ndarray,
-                  rng: np.random.Generator, record: bool = False) -> TaskRollouts:
+                  rng: np.random.Generator, record: bool = False, option_clock: bool = True) -> TaskRollouts:
     """B final-task rollouts of the hierarchical policy ``choice`` (region → option index, −1: none)
     from ``starts``; ``record`` keeps the (T+1, B, 2) positions. An episode that is in no region with
-    a chosen option yet stands still."""
+    a chosen option yet stands still. ``option_clock``: an option observes the steps since its region
+    took over (it trained from t = 0 in that region), not the episode's (Q23)."""
     state = problem.sim_reset(starts, rng)
     episodes = Episodes(problem, problem.sim_position(state))
     current = np.full(len(state), -1)
+    owner = np.full(len(state), -1)  # the region whose option runs, and the step it took over
+    since = np.zeros(len(state), dtype=np.int64)
     path = [problem.sim_position(state).copy()] if record else None
     for t in range(problem.horizon + 1):
         region = episodes.region
         chosen = np.where(region >= 0, choice[np.maximum(region, 0)], -1)
         current = np.where(chosen >= 0, chosen, current)
+        takeover = (chosen >= 0) & (region != owner)
+        owner[takeover], since[takeover] = region[takeover], t
         live = episodes.live()
         moving = current[live] >= 0
         rows = live[moving]
         blocked = np.zeros(len(live), dtype=bool)
         if len(rows):
-            actions = problem.act_each(actors, current[rows], problem.sim_observe(state[rows], t))
+            clock = t - since[rows] if option_clock else t
+            actions = problem.act_each(actors, current[rows], problem.sim_observe(state[rows], clock))
             state[rows], blocked[moving] = problem.sim_step(state[rows], actions)
         going = episodes.move(live, problem.sim_position(state[live]), blocked)
         if path is not None:

@@ -28,7 +28,8 @@ def run(spec: JobSpec) -> StageOutput:
     states = [option_state(spec.root, ref) for ref in spec.inputs["policies"]]
     ro = learner_of(spec).task_rollouts(states, problem, starts, rng)  # a policy with its own memory (SpectRL)
     if ro is None:
-        ro = problem.task_rollouts(actors(spec, problem), option_choice(problem, plan_df), starts, rng)
+        ro = problem.task_rollouts(actors(spec, problem), option_choice(problem, plan_df), starts, rng,
+                                   option_clock=spec.config["clock"] == "option")
     return StageOutput(evaluation_frame(spec, problem, plan_df, ro), {"samples": 0})
 
 

@@ -149,3 +149,20 @@ def test_video_of_the_policy_with_its_plan(script_run, tmp_path):
         res = CliRunner().invoke(main, [*video, "-o", str(tmp_path / "a.mp4")])
         assert res.exit_code == 2 and "needs ffmpeg" in res.output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.gif"]  # nothing half-written
+
+
+def test_option_clock_bench_replays_the_recorded_evaluations(script_run):
+    """bench/option_clock.py replays each round's evaluate job from the store: with the clock the job ran
+    with it must give the recorded success (the rooms observe no time, so the other clock gives it too)."""
+    _, store = script_run
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "option_clock.py"), "--store", str(store),
+                          "four-rooms-tiny"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = [line.split() for line in out.stdout.splitlines() if line.split()[:1] in (["1"], ["2"])]
+    recorded = avi_orch.load_run(store, "four-rooms-tiny").evaluations.success_rate.tolist()
+    assert [int(r[0]) for r in rows] == [1, 2] and max(recorded) > 0.5  # a policy that learned
+    for row, success in zip(rows, recorded, strict=True):
+        assert float(row[3]) == float(row[4]) == float(row[6]) == round(success, 3) and row[5] == "option"
+    bad = subprocess.run([sys.executable, str(ROOT / "bench" / "option_clock.py"), "--store", str(store), "nope"],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 1 and "no run 'nope'" in bad.stderr and "Traceback" not in bad.stderr

@@ -73,10 +73,10 @@ class HierarchicalPolicy:
             self.current = int(self.choice[region])
             if region != self.owner:
                 self.owner, self.since = region, self.steps
-        self.steps += 1
+        clock, self.steps = self.steps - self.since, self.steps + 1
         if self.current < 0:
             return np.zeros(self.problem.act_dim)
-        seen = self.problem.reclock(obs[None], self.steps - 1 - self.since) if self.option_clock else obs[None]
+        seen = self.problem.reclock(obs[None], clock) if self.option_clock else obs[None]
         return np.asarray(self.actors[self.current](seen), dtype=np.float64)[0]
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,

@@ -20,6 +20,7 @@ sys.path.insert(0, str(ROOT))
 
 from avi_orch import open_store  # noqa: E402
 from avi_orch.api import Run, RunError  # noqa: E402
+from avi_orch.stages.common import JobSpec  # noqa: E402
 from avi_orch.task import WHOLE_TASK  # noqa: E402
 
 
@@ -53,11 +54,15 @@ def main() -> None:
     refs = store.run_refs(args.run)
     evaluations = refs[refs.stage == "evaluate"].set_index("round")
     ev = run.evaluations.set_index("iteration")
+    rounds = rounds_of(args.rounds, int(ev.index.max()) if len(ev) else 0)
+    if not rounds:
+        sys.exit(f"option_clock: error: {args.run} has no evaluated round {args.rounds or ''}; rounds are "
+                 f"1..{int(ev.index.max()) if len(ev) else 0}")
     print(f"{args.run}: success over each evaluate job's own episodes, with the clock it ran with (jobs made "
           "before evaluation.clock existed ran with the episode's) and with the other")
     print(f"{'round':>5} {'samples':>11} {'episodes':>8} {'recorded':>9} {'replayed':>9} {'clock':>8} "
           f"{'other clock':>11}")
-    for r in rounds_of(args.rounds, int(ev.index.max()) if len(ev) else 0):
+    for r in rounds:
         try:
             policy = run.policy(r)
         except RunError as exc:
@@ -66,8 +71,7 @@ def main() -> None:
         recorded = job.get("clock", "episode")
         problem, successes = policy.problem, []
         for clock in (recorded, "episode" if recorded == "option" else "option"):
-            seed = np.random.SeedSequence([int(job["seed"]), int(job["identity"][:16], 16)])  # the job's stream
-            rng = np.random.default_rng(seed)
+            rng = np.random.default_rng(JobSpec("evaluate", "", job["identity"], "", {"seed": job["seed"]}).seed)
             starts = problem.initial_starts(problem.regions.initial, int(job["episodes"]), rng)
             ro = problem.task_rollouts(policy.actors, policy.choice, starts, rng, option_clock=clock == "option")
             successes.append(float(ro.reached.mean()))
@@ -76,4 +80,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:  # it only reads the store: nothing to clean up
+        sys.exit("option_clock: interrupted")

@@ -302,6 +302,37 @@ def _merge(store: Store, runs: list[str], new: dict[str, pd.DataFrame], folder: 
     _write_atomic(folder / "meta.json", json.dumps(meta, indent=1, sort_keys=False) + "\n")
 
 
+REPLAY_FIGURES: list[dict[str, str]] = [f for f in DEFAULT_FIGURES if f["y"] == "success"]
+
+
+def export_replay(evaluations: pd.DataFrame, folder: str | Path, replayed: dict[str, Any],
+                  repo: str | Path | None = None) -> Path:
+    """A replay of recorded runs' evaluations (``bench/option_clock.py``) as an experiment folder that
+    ``redraw`` and a figure's ``"with"`` read like any other: ``evaluations`` holds the store's rows of
+    the replayed rounds with ``success_rate`` as replayed and ``task`` naming the replay; the rows of
+    its runs replace theirs, other runs' rows are kept. ``replayed`` (what was replayed, from which
+    store) goes into meta.json's ``exports``, beside the code that replayed it."""
+    runs = sorted(set(evaluations.run))
+    if not runs:
+        raise ValueError("no replayed rounds to export")
+    folder = Path(folder)
+    _check_layout(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    with _folder_locked(folder):
+        old = read_checked(folder)
+        ev = old["evaluations"]
+        kept = ev[~ev.run.isin(runs)] if len(ev) else ev
+        merged = pd.concat([f for f in (kept, evaluations) if len(f)], ignore_index=True)
+        _write_atomic(folder / "evaluations.csv", _csv_text(_ordered(merged, "evaluations")))
+        meta = old["meta"] or {"experiment": folder.name, "figures": REPLAY_FIGURES, "exports": {}}
+        version = code_version(repo or Path(__file__).resolve().parents[1])
+        for run in runs:
+            meta["exports"][run] = {**version, **_jsonable(replayed)}
+        meta["exports"] = dict(sorted(meta["exports"].items()))
+        _write_atomic(folder / "meta.json", json.dumps(meta, indent=1, sort_keys=False) + "\n")
+    return folder
+
+
 def labelled(data: dict[str, Any]) -> pd.DataFrame:
     """The experiment's evaluations with a ``task`` column that names each curve: the task, and for a
     transfer run (options from another run) the task with ``(R-AVI, reused options)``."""

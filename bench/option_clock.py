@@ -1,10 +1,12 @@
 """The final task's success under each option clock (``evaluation.clock``, FIDELITY Q23), from a store.
 
-    python bench/option_clock.py --store S RUN [--rounds 3-6]
+    python bench/option_clock.py --store S RUN [--rounds 3-6] [--results-data docs/results/data/EXP]
 
 For each round: the success the evaluate stage recorded, then the round's hierarchical policy again
 on the same episodes (the evaluate job's own seeded stream), once with the clock the run evaluated
 with and once with the other. The first must equal the recorded success: that checks the replay.
+``--results-data`` keeps the other clock's successes as an experiment folder (``task`` "TASK (CLOCK
+clock, replayed)", written after each round), so a figure's ``"with"`` draws them beside the run.
 """
 
 from __future__ import annotations
@@ -14,12 +16,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from avi_orch import open_store  # noqa: E402
 from avi_orch.api import Run, RunError  # noqa: E402
+from avi_orch.results_data import check_experiment_folder, export_replay  # noqa: E402
 from avi_orch.stages.common import JobSpec  # noqa: E402
 from avi_orch.task import WHOLE_TASK  # noqa: E402
 
@@ -38,7 +42,13 @@ def main() -> None:
     ap.add_argument("--store", required=True)
     ap.add_argument("run")
     ap.add_argument("--rounds", help="a round or a range, e.g. 3-6 (default: every evaluated round)")
+    ap.add_argument("--results-data", help="an experiment folder to keep the other clock's successes in")
     args = ap.parse_args()
+    if args.results_data:
+        try:
+            check_experiment_folder(args.results_data)
+        except ValueError as exc:
+            sys.exit(f"option_clock: error: --results-data: {exc}")
     import torch
 
     torch.set_num_threads(1)  # as the worker that ran the evaluate job: the same float sums
@@ -62,6 +72,7 @@ def main() -> None:
           "before evaluation.clock existed ran with the episode's) and with the other")
     print(f"{'round':>5} {'samples':>11} {'episodes':>8} {'recorded':>9} {'replayed':>9} {'clock':>8} "
           f"{'other clock':>11}")
+    replayed = []
     for r in rounds:
         try:
             policy = run.policy(r)
@@ -77,6 +88,14 @@ def main() -> None:
             successes.append(float(ro.reached.mean()))
         print(f"{r:>5} {int(ev.loc[r, 'samples']):>11,} {int(job['episodes']):>8} {ev.loc[r, 'success_rate']:>9.3f} "
               f"{successes[0]:>9.3f} {recorded:>8} {successes[1]:>11.3f}", flush=True)
+        if args.results_data:
+            other = "episode" if recorded == "option" else "option"
+            row = ev.loc[[r]].reset_index().drop(columns=["discounted_return", "crash_rate"], errors="ignore")
+            replayed.append(row.assign(task=f"{task.name} ({other} clock, replayed)", success_rate=successes[1],
+                                       recorded_success_rate=ev.loc[r, "success_rate"], recorded_clock=recorded,
+                                       replayed_recorded_clock=successes[0]))
+            export_replay(pd.concat(replayed, ignore_index=True), args.results_data,
+                          {"replay_of": args.run, "store": str(Path(args.store).resolve()), "clock": other})
 
 
 if __name__ == "__main__":

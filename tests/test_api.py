@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import avi_orch
+from avi_orch.results_data import read_experiment, redraw
 from avi_orch.runs import RunError
 from avi_orch.task import TaskError, apply_overrides, task_from_dict
 from tests.conftest import JOBS, ROOT
@@ -155,14 +156,29 @@ def test_option_clock_bench_replays_the_recorded_evaluations(script_run):
     """bench/option_clock.py replays each round's evaluate job from the store: with the clock the job ran
     with it must give the recorded success (the rooms observe no time, so the other clock gives it too)."""
     _, store = script_run
+    data = store.parent / "replay-data"
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "option_clock.py"), "--store", str(store),
-                          "four-rooms-tiny"], capture_output=True, text=True, timeout=300)
+                          "four-rooms-tiny", "--results-data", str(data)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     rows = [line.split() for line in out.stdout.splitlines() if line.split()[:1] in (["1"], ["2"])]
     recorded = avi_orch.load_run(store, "four-rooms-tiny").evaluations.success_rate.tolist()
     assert [int(r[0]) for r in rows] == [1, 2] and max(recorded) > 0.5  # a policy that learned
     for row, success in zip(rows, recorded, strict=True):
         assert float(row[3]) == float(row[4]) == float(row[6]) == round(success, 3) and row[5] == "option"
+    # --results-data keeps the other clock's successes as an experiment folder that redraw reads
+    kept = read_experiment(data)["evaluations"]
+    assert kept.task.unique().tolist() == ["four-rooms-tiny (episode clock, replayed)"]
+    assert kept.iteration.tolist() == [1, 2] and kept.success_rate.tolist() == pytest.approx(recorded, abs=1e-9)
+    assert (kept.recorded_clock == "option").all()
+    assert kept.recorded_success_rate.tolist() == pytest.approx(recorded, abs=1e-9)
+    written, _ = redraw(data, store.parent / "replay-figures")
+    assert sorted(p.name for p in written) == ["replay-data-success-minutes.png", "replay-data-success.png"]
+    (store.parent / "a-file").write_text("x")
+    refused = subprocess.run([sys.executable, str(ROOT / "bench" / "option_clock.py"), "--store", str(store),
+                              "four-rooms-tiny", "--results-data", str(store.parent / "a-file")],
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 1 and "--results-data" in refused.stderr and "is a file" in refused.stderr
+    assert "Traceback" not in refused.stderr and (store.parent / "a-file").read_text() == "x"
     bad = subprocess.run([sys.executable, str(ROOT / "bench" / "option_clock.py"), "--store", str(store), "nope"],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 1 and "no run 'nope'" in bad.stderr and "Traceback" not in bad.stderr

@@ -82,11 +82,25 @@ def interrupt(signum: int, frame: FrameType | None) -> None:
     engine) with three calls of ``ctypes.cast``, and it does not check what they return. An
     exception raised in one crashed the process with SIGSEGV (2 in 200 SIGTERMs of an inline
     ARS run; tests/test_executors.py makes it certain). The signal is sent again a millisecond later,
-    once the cast has returned."""
-    if frame is not None and frame.f_code is getattr(ctypes.cast, "__code__", None):
+    once the cast has returned. Inside means any cast frame on the stack, not only the innermost: a
+    handler that looked at the innermost alone raised in what a wrapped cast called (the test's, under
+    load)."""
+    if _inside_cast(frame):
         threading.Timer(0.001, os.kill, (os.getpid(), signum)).start()
         return
     raise KeyboardInterrupt
+
+
+_CAST_CODE = ctypes.cast.__code__  # the library's, in case something wraps ctypes.cast later
+
+
+def _inside_cast(frame: FrameType | None) -> bool:
+    codes = (_CAST_CODE, getattr(ctypes.cast, "__code__", None))
+    while frame is not None:
+        if frame.f_code in codes:
+            return True
+        frame = frame.f_back
+    return False
 
 
 @contextlib.contextmanager

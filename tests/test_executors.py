@@ -86,3 +86,27 @@ def test_a_signal_inside_numbas_generator_unboxing_waits_instead_of_crashing(tmp
     assert crashed.returncode == -signal.SIGSEGV, (crashed.returncode, crashed.stdout, crashed.stderr)
     fixed = run("interrupt")
     assert fixed.returncode == 0 and fixed.stdout.strip() == "interrupted after the kernel", fixed.stderr
+
+
+def test_interrupt_waits_in_any_cast_frame_on_the_stack_not_only_the_innermost(monkeypatch):
+    """The numba test's wrapper calls the library's cast: a re-sent signal landing in that inner frame
+    (it did once, under load) must wait too, or it raises inside the unboxing and the process crashes."""
+    import ctypes
+    import sys
+
+    from avi_orch.executors import _inside_cast
+
+    seen = {}
+    real = ctypes.cast
+
+    def probe(frame_of):  # what the handler would see, from inside a frame the wrapper called
+        seen[frame_of] = _inside_cast(sys._getframe())
+
+    def wrapper(obj, typ):
+        probe("wrapper's callee")
+        return real(obj, typ)
+
+    monkeypatch.setattr(ctypes, "cast", wrapper)
+    ctypes.cast(ctypes.c_void_p(0), ctypes.c_void_p)
+    probe("outside")
+    assert seen == {"wrapper's callee": True, "outside": False}

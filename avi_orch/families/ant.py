@@ -16,7 +16,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from avi_orch.config import ConfigError, build, check_keys, setting, shown
-from avi_orch.envs.ant import ANT_EDGES, CLOCK, MAZES, AntBatch, ant_regions, observation_dim, sample_start
+from avi_orch.envs.ant import (
+    ANT_EDGES,
+    CLOCK,
+    MAZES,
+    AntBatch,
+    ant_regions,
+    observation_dim,
+    push_penalty_threshold,
+    sample_start,
+)
 from avi_orch.families.base import (
     EdgeMDP,
     EnvSection,
@@ -65,6 +74,7 @@ class AntProblem(Problem):
         super().__init__(spec)
         self.maze: str = spec["maze"]
         self.batch = AntBatch(self.maze, spec.get("push_block_size", 1.0))
+        self.push_threshold = push_penalty_threshold(spec.get("push_block_size", 1.0))
         self.obs_dim = self.state_dim = self.batch.obs_dim
 
     def initial_starts(self, region: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -99,15 +109,17 @@ class AntProblem(Problem):
 
 class AntEdgeEnv(EdgeMDP):
     """An edge's training MDP (facts §3.2): reward −‖xy − centre(target)‖, minus AntPush's
-    ``penalty`` while the block is pushed north (it jams the exit)."""
+    ``penalty`` while the block is pushed north (it jams the exit): 0.01 past the walls, as the
+    reference's flush block (``push_penalty_threshold``)."""
 
     def __init__(self, problem: AntProblem, source: int, target: int, penalty: float) -> None:
         super().__init__(problem, source, target)
         self.penalty = penalty
+        self.threshold = problem.push_threshold
 
     def reward(self, obs: np.ndarray) -> float:
         r = -self.distance(obs)
-        if self.penalty and obs[16] > 0.01:
+        if self.penalty and obs[16] > self.threshold:
             r -= self.penalty
         return r
 

@@ -4,7 +4,16 @@ import mujoco
 import numpy as np
 import pytest
 
-from avi_orch.envs.ant import MAZES, AntMazeEnv, cell_centres, maze_model, pushed_block
+from avi_orch.envs.ant import (
+    MAZES,
+    AntBatch,
+    AntMazeEnv,
+    cell_centres,
+    maze_model,
+    push_penalty_threshold,
+    pushed_block,
+    sample_start,
+)
 from avi_orch.families import FAMILIES
 from avi_orch.task import TaskError, parse_task
 
@@ -71,6 +80,30 @@ def test_push_block_size_reaches_the_physics_and_the_key_only_when_set():
     fall = (JOBS / "ant_fall.toml").read_text().replace("[env]\n", "[env]\npush_block_size = 0.99\n", 1)
     with pytest.raises(TaskError, match=r"^env.push_block_size: sets AntPush's block only, and the maze is AntFall"):
         parse_task(fall)
+
+
+def test_the_push_penalty_counts_from_the_walls_so_a_cleared_block_rattling_in_its_clearance_is_no_push():
+    """The reference's 0.01 is past a flush block's walls. The 0.99 block rattles in its 0.04 of
+    clearance under random actions from the gap's starts: 0.01 from its centre was crossed in a third
+    of those steps (the penalty on for no push); 0.01 past the walls is not, and a real push north is."""
+    assert push_penalty_threshold() == 0.01 and push_penalty_threshold(0.99) == pytest.approx(0.05)
+    batch, rng = AntBatch("AntPush", 0.99), np.random.default_rng(0)
+    state = batch.reset(np.stack([sample_start("AntPush", 3, rng) for _ in range(20)]), rng)
+    y = []
+    for t in range(30):
+        state = batch.step(state, rng.uniform(-30, 30, (20, 8)))
+        y.append(batch.obs(state, t + 1)[:, 16])
+    y = np.array(y)
+    assert (y > 0.01).mean() > 0.1 and (y > push_penalty_threshold(0.99)).mean() == 0
+    family = FAMILIES.get("ant")
+    problem = family.problem(family.problem_spec(parse_task((JOBS / "ant_push.toml").read_text())))
+    env = problem.edge_env(3, 4, 10.0)
+    obs = np.zeros(34)
+    obs[:2] = [0.0, 19.0]  # at the goal's centre: the reward is the penalty alone
+    obs[16] = 0.03
+    assert env.reward(obs) == 0.0
+    obs[16] = 0.2  # pushed north past its clearance, toward the exit it jams
+    assert env.reward(obs) == -10.0
 
 
 def test_fall_block_drops_into_the_chasm():

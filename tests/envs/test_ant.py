@@ -266,3 +266,20 @@ def test_reset_from_a_full_observation_restores_the_ant():
     obs = batch.obs(state, 5)  # a state collected in D is an observation
     again = batch.reset(obs, rng)
     np.testing.assert_array_equal(batch.obs(again, 5), obs)  # qpos and qvel, block joints included
+
+
+def test_push_penalty_bench_prints_both_thresholds_and_refuses_a_bad_size():
+    import subprocess
+    import sys
+
+    from ..conftest import ROOT
+
+    bench = [sys.executable, str(ROOT / "bench" / "push_penalty.py")]
+    out = subprocess.run([*bench, "--episodes", "4", "--steps", "3"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = [line.split() for line in out.stdout.splitlines()[1:]]
+    assert len(rows) == 12  # the flush block has one threshold, the cleared one two, per starts and actions
+    on = {(r[0], r[1], r[2], r[3]): float(r[5]) for r in rows}
+    assert on["0.99", "gap", "zero", "0.010"] > 0 and on["0.99", "gap", "zero", "0.050"] == 0  # the rattle
+    bad = subprocess.run([*bench, "--episodes", "0"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "--episodes" in bad.stderr and "Traceback" not in bad.stderr

@@ -210,14 +210,24 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def check_experiment_folder(folder: str | Path) -> None:
-    """``ValueError`` (one line) unless ``folder`` can take an export: absent, empty, or an experiment's
-    folder (it has meta.json) whose tables read back. A file, a symbolic link or a folder of other
-    files (a home directory, a source tree) is refused, since an export writes its tables there."""
+def check_experiment_folder(folder: str | Path, kind: str = "export") -> None:
+    """``ValueError`` (one line) unless ``folder`` can take an export (``kind`` "export") or a replay
+    (``"replay"``, ``export_replay``): absent, empty, or an experiment's folder of that kind (it has
+    meta.json) whose tables read back. A file, a symbolic link or a folder of other files (a home
+    directory, a source tree) is refused, since an export writes its tables there."""
     folder = Path(folder)
     _check_layout(folder)
     if (folder / "meta.json").is_file():
-        read_checked(folder)
+        _check_kind(folder, read_checked(folder)["meta"], kind)
+
+
+def _check_kind(folder: Path, meta: dict[str, Any], kind: str) -> None:
+    """One kind to a folder: an export would replace a replay's rows with the recorded ones, a replay
+    the run's own rows with replayed ones."""
+    if meta and meta.get("kind", "export") != kind:
+        held = "a replay (bench/option_clock.py)" if kind == "export" else "an export of runs"
+        raise ValueError(f"{folder} holds {held}, not {'an export' if kind == 'export' else 'a replay'}; "
+                         "give a folder of its own")
 
 
 def _check_layout(folder: Path) -> None:
@@ -275,6 +285,7 @@ def _folder_locked(folder: Path) -> Iterator[None]:
 def _merge(store: Store, runs: list[str], new: dict[str, pd.DataFrame], folder: Path, experiment: str,
            figures: list[dict[str, Any]] | None, repo: str | Path | None) -> None:
     old = read_checked(folder)
+    _check_kind(folder, old["meta"], "export")
     for name in KEYS:
         kept = old[name][~old[name].run.isin(runs)] if len(old[name]) else old[name]
         frames = [f for f in (kept, new[name]) if len(f)]
@@ -320,11 +331,12 @@ def export_replay(evaluations: pd.DataFrame, folder: str | Path, replayed: dict[
     folder.mkdir(parents=True, exist_ok=True)
     with _folder_locked(folder):
         old = read_checked(folder)
+        _check_kind(folder, old["meta"], "replay")
         ev = old["evaluations"]
         kept = ev[~ev.run.isin(runs)] if len(ev) else ev
         merged = pd.concat([f for f in (kept, evaluations) if len(f)], ignore_index=True)
         _write_atomic(folder / "evaluations.csv", _csv_text(_ordered(merged, "evaluations")))
-        meta = old["meta"] or {"experiment": folder.name, "figures": REPLAY_FIGURES, "exports": {}}
+        meta = old["meta"] or {"experiment": folder.name, "kind": "replay", "figures": REPLAY_FIGURES, "exports": {}}
         version = code_version(repo or Path(__file__).resolve().parents[1])
         for run in runs:
             meta["exports"][run] = {**version, **_jsonable(replayed)}

@@ -46,7 +46,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.results_data:
         try:
-            check_experiment_folder(args.results_data)
+            check_experiment_folder(args.results_data, kind="replay")
         except ValueError as exc:
             sys.exit(f"option_clock: error: --results-data: {exc}")
     import torch

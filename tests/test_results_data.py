@@ -19,7 +19,17 @@ from click.testing import CliRunner
 from avi_orch import open_store
 from avi_orch.cli import main
 from avi_orch.figures import curve_data, curves_of
-from avi_orch.results_data import RECENT, check_figure, export, labelled, read_experiment, redraw, select_runs
+from avi_orch.results_data import (
+    RECENT,
+    check_experiment_folder,
+    check_figure,
+    export,
+    export_replay,
+    labelled,
+    read_experiment,
+    redraw,
+    select_runs,
+)
 
 from .conftest import JOBS
 
@@ -211,3 +221,26 @@ def test_the_per_option_table_is_printed_from_the_committed_csvs(tiny_store: Pat
     closed.stdout.close()
     _, err = closed.communicate(timeout=120)
     assert closed.returncode == 1 and err == "", err
+
+
+def test_a_replay_and_an_export_never_share_a_folder(tiny_store: Path, tmp_path: Path) -> None:
+    """A replay's rows carry the run's name: written into the run's export they would replace its
+    recorded evaluations, and an export into a replay would replace the replayed ones. Each refuses
+    the other's folder in one line, before writing anything."""
+    store = open_store(tiny_store, readonly=True)
+    exported = export(store, RUNS[:1], tmp_path / "exported")
+    ev = read_experiment(exported)["evaluations"].assign(task="four-rooms-tiny (episode clock, replayed)")
+    replay = export_replay(ev, tmp_path / "replay", {"replay_of": RUNS[0], "clock": "episode"})
+    assert json.loads((replay / "meta.json").read_text())["kind"] == "replay"
+    before = {"exported": snapshot(exported), "replay": snapshot(replay)}
+    with pytest.raises(ValueError, match=r"exported holds an export of runs, not a replay; give a folder"):
+        export_replay(ev, exported, {"replay_of": RUNS[0]})
+    with pytest.raises(ValueError, match=r"exported holds an export of runs, not a replay"):
+        check_experiment_folder(exported, kind="replay")
+    with pytest.raises(ValueError, match=r"replay holds a replay \(bench/option_clock.py\), not an export"):
+        export(store, RUNS[:1], replay)
+    with pytest.raises(ValueError, match=r"replay holds a replay"):
+        check_experiment_folder(replay)
+    assert {"exported": snapshot(exported), "replay": snapshot(replay)} == before
+    export_replay(ev, replay, {"replay_of": RUNS[0]})  # its own kind: replaced in place
+    assert read_experiment(replay)["evaluations"].task.unique().tolist() == [ev.task[0]]

@@ -123,8 +123,9 @@ PUSH_PENALTY_DISPLACEMENT = 0.01  # facts §3: AntPush's penalty is on past this
 def push_penalty_threshold(push_block_size: float = 1.0) -> float:
     """The block's y-displacement past which AntPush's penalty is on: the reference's 0.01 past the
     walls. The reference's block is flush with them, so that is 0.01; a smaller block rattles in its
-    clearance, 4·(1 − size) each way (within ±0.022 under random actions from the gap's starts at
-    0.99), and with 0.01 there the penalty was on in a third of those steps, for no push at all."""
+    clearance, 4·(1 − size) each way (at 0.99 it went from −0.037 to 0.037 under random actions from
+    the gap's starts), and with 0.01 there the penalty was on in a third of those steps, for no push
+    at all (bench/push_penalty.py)."""
     return PUSH_PENALTY_DISPLACEMENT + SCALING / 2 * (1.0 - push_block_size)
 
 

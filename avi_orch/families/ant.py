@@ -56,7 +56,10 @@ class AntEnvConfig:
                                           "the reference's, flush with the walls at three corners, which hold it "
                                           "(it moves only under more than 1 N, at a fifth of the speed it has "
                                           "clear of them); 0.99 clears them, as AntFall's block (RESULTS.md, "
-                                          "AntPush). AntPush only.", ge=0.9, le=1)
+                                          "AntPush). The −`learner.push_penalty` counts from the walls: it is on "
+                                          "past 0.01 + 4·(1 − size) of the block's y-displacement, 0.01 for the "
+                                          "reference's block and 0.05 at 0.99, whose block rattles within its 0.04 "
+                                          "of clearance. AntPush only.", ge=0.9, le=1)
 
 
 def block_size(env: AntEnvConfig) -> dict[str, float]:

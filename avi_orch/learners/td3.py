@@ -114,7 +114,8 @@ class TD3Config:
                                    "faster; its random draws come from the learner's numpy RNG).",
                           choices=("torch", "compiled"))
     push_penalty: float = setting(10.0, "AntPush only: subtracted from the reward while the block's y "
-                                        "displacement exceeds 0.01 (§3.2).", ge=0)
+                                        "displacement exceeds 0.01 past the walls (§3.2; "
+                                        "`env.push_block_size`).", ge=0)
 
     def check(self) -> str | None:
         if self.engine == "compiled" and self.observation_normalization != "none":

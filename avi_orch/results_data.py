@@ -317,12 +317,13 @@ REPLAY_FIGURES: list[dict[str, str]] = [f for f in DEFAULT_FIGURES if f["y"] == 
 
 
 def export_replay(evaluations: pd.DataFrame, folder: str | Path, replayed: dict[str, Any],
-                  repo: str | Path | None = None) -> Path:
+                  version: dict[str, Any] | None = None) -> Path:
     """A replay of recorded runs' evaluations (``bench/option_clock.py``) as an experiment folder that
     ``redraw`` and a figure's ``"with"`` read like any other: ``evaluations`` holds the store's rows of
     the replayed rounds with ``success_rate`` as replayed and ``task`` naming the replay; the rows of
     its runs replace theirs, other runs' rows are kept. ``replayed`` (what was replayed, from which
-    store) goes into meta.json's ``exports``, beside the code that replayed it."""
+    store) goes into meta.json's ``exports``, beside the code that replayed it: ``version``, taken when
+    the replay began (``code_version``; default: this package's checkout now)."""
     runs = sorted(set(evaluations.run))
     if not runs:
         raise ValueError("no replayed rounds to export")
@@ -337,7 +338,7 @@ def export_replay(evaluations: pd.DataFrame, folder: str | Path, replayed: dict[
         merged = pd.concat([f for f in (kept, evaluations) if len(f)], ignore_index=True)
         _write_atomic(folder / "evaluations.csv", _csv_text(_ordered(merged, "evaluations")))
         meta = old["meta"] or {"experiment": folder.name, "kind": "replay", "figures": REPLAY_FIGURES, "exports": {}}
-        version = code_version(repo or Path(__file__).resolve().parents[1])
+        version = version or code_version(Path(__file__).resolve().parents[1])
         for run in runs:
             meta["exports"][run] = {**version, **_jsonable(replayed)}
         meta["exports"] = dict(sorted(meta["exports"].items()))

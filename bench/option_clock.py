@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 from avi_orch import open_store  # noqa: E402
 from avi_orch.api import Run, RunError  # noqa: E402
-from avi_orch.results_data import check_experiment_folder, export_replay  # noqa: E402
+from avi_orch.results_data import check_experiment_folder, code_version, export_replay  # noqa: E402
 from avi_orch.stages.common import JobSpec  # noqa: E402
 from avi_orch.task import WHOLE_TASK  # noqa: E402
 
@@ -72,7 +72,7 @@ def main() -> None:
           "before evaluation.clock existed ran with the episode's) and with the other")
     print(f"{'round':>5} {'samples':>11} {'episodes':>8} {'recorded':>9} {'replayed':>9} {'clock':>8} "
           f"{'other clock':>11}")
-    replayed = []
+    replayed, version = [], code_version(ROOT)  # the code that replays, before the checkout can move on
     for r in rounds:
         try:
             policy = run.policy(r)
@@ -95,7 +95,7 @@ def main() -> None:
                                        recorded_success_rate=ev.loc[r, "success_rate"], recorded_clock=recorded,
                                        replayed_recorded_clock=successes[0]))
             export_replay(pd.concat(replayed, ignore_index=True), args.results_data,
-                          {"replay_of": args.run, "store": str(Path(args.store).resolve()), "clock": other})
+                          {"replay_of": args.run, "store": str(Path(args.store).resolve()), "clock": other}, version)
 
 
 if __name__ == "__main__":

@@ -242,5 +242,6 @@ def test_a_replay_and_an_export_never_share_a_folder(tiny_store: Path, tmp_path:
     with pytest.raises(ValueError, match=r"replay holds a replay"):
         check_experiment_folder(replay)
     assert {"exported": snapshot(exported), "replay": snapshot(replay)} == before
-    export_replay(ev, replay, {"replay_of": RUNS[0]})  # its own kind: replaced in place
+    export_replay(ev, replay, {"replay_of": RUNS[0]}, {"commit": "abc123"})  # its own kind: replaced in place
+    assert json.loads((replay / "meta.json").read_text())["exports"][RUNS[0]]["commit"] == "abc123"  # as it began
     assert read_experiment(replay)["evaluations"].task.unique().tolist() == [ev.task[0]]

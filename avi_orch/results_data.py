@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import datetime as dt
 import fcntl
+import itertools
 import json
 import os
 import platform
@@ -369,6 +370,72 @@ def summary(ev: pd.DataFrame, threshold: float = 0.9) -> pd.DataFrame:
                      f"samples to success ≥ {threshold:g} (mean, n reached)":
                          f"{reached.mean():,.0f} ({len(reached)}/{len(final)})" if len(reached)
                          else f"— (0/{len(final)})"})
+    return pd.DataFrame(rows)
+
+
+def run_settings(data: dict[str, Any], run: str) -> dict[str, Any]:
+    """The resolved settings ``run`` was exported with (meta.json's ``tasks``, under the task's name or,
+    where the folder holds another budget of it, ``name@task_hash``); {} for a replay."""
+    runs = data["runs"]
+    row = runs[runs.run == run] if len(runs) else runs
+    if row.empty:
+        return {}
+    task, task_hash = str(row.task.iloc[0]), str(row.task_hash.iloc[0])
+    tasks = data["meta"].get("tasks", {})
+    entry = tasks.get(f"{task}@{task_hash}", tasks.get(task, {}))
+    return dict(entry.get("settings", {}))
+
+
+def run_table(folder: str | Path, threshold: float = 0.8) -> pd.DataFrame:
+    """One row per run of an experiment folder, from its CSVs: the method (algorithm, the final task's
+    clock, the stop rule), the rounds and samples run, the best success, the first round at which the
+    success reached ``threshold`` (its samples and wall seconds), and the limiting option: the plan's
+    option of lowest estimated success (``estimate_success``; in folders exported before it, the
+    recent training success) in the last round below ``threshold``, ties to the one that ended
+    farthest from its target. A replay's runs are labelled
+    with the clock they were replayed under and have no options of their own."""
+    data = read_checked(Path(folder))
+    ev, tr, meta = data["evaluations"], data["training"], data["meta"]
+    replay = meta.get("kind") == "replay"
+    rows = []
+    for run, g in ev.groupby("run", sort=True):
+        g = g.sort_values("iteration")
+        settings = run_settings(data, str(run))
+        avi, evaluation = settings.get("avi", {}), settings.get("evaluation", {})
+        clock = meta["exports"].get(run, {}).get("clock") if replay else evaluation.get("clock", "episode")
+        algorithm = str(g.algorithm.iloc[0]) if "algorithm" in g and g.algorithm.notna().any() else "a-avi"
+        hierarchical = algorithm in ("a-avi", "r-avi") or replay
+        best = g.loc[g.success_rate.idxmax()]
+        hit = g[g.success_rate >= threshold]
+        below = g[g.iteration < hit.iteration.iloc[0]] if len(hit) else g
+        row: dict[str, Any] = {
+            "experiment": Path(folder).name, "run": run, "task": g.task.iloc[0],
+            "algorithm": algorithm + (" (replay)" if replay else ""),
+            "seed": int(g.seed.iloc[0]) if "seed" in g and g.seed.notna().any() else None,
+            "clock": clock if hierarchical else None,
+            "stop_rule": (f"{avi.get('stop_scope', 'option')} {avi['stop_success']:g}, "
+                          f"{avi.get('reallocate_order', 'plan')} first")
+            if hierarchical and "stop_success" in avi else None,
+            "rounds": len(g), "samples": int(g.samples.iloc[-1]),
+            "best_success": float(best.success_rate), "best_round": int(best.iteration),
+            "round_to_threshold": int(hit.iteration.iloc[0]) if len(hit) else None,
+            "samples_to_threshold": int(hit.samples.iloc[0]) if len(hit) else None,
+            "wall_to_threshold": float(hit.wall_seconds.iloc[0]) if len(hit) else None,
+            "limiting_option": None, "limiting_success": None, "limiting_measure": None}
+        if hierarchical and len(below) and len(tr) and "plan" in below:
+            last = below.iloc[-1]
+            plan = str(last.plan).split(" -> ")
+            options = tr[(tr.run == run) & (tr["round"] == last.iteration)
+                         & tr.edge.isin([f"{a}->{b}" for a, b in itertools.pairwise(plan)])]
+            measure = next((c for c in ("estimate_success", "success_recent", "success_last")
+                            if c in options and options[c].notna().any()), None)
+            if measure is not None:  # ties (all at 0.00 early on) go to the option that ended farthest away
+                by = [measure, *[c for c in ("distance_recent", "distance_last") if c in options][:1]]
+                weakest = options.sort_values(by, ascending=[True, False][:len(by)], kind="mergesort").iloc[0]
+                row |= {"limiting_option": str(weakest.edge).replace("->", " → "),
+                        "limiting_success": float(weakest[measure]),
+                        "limiting_measure": "estimated" if measure == "estimate_success" else "training"}
+        rows.append(row)
     return pd.DataFrame(rows)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import json
 import re
 import shutil
@@ -28,6 +29,7 @@ from avi_orch.results_data import (
     labelled,
     read_experiment,
     redraw,
+    run_table,
     select_runs,
 )
 
@@ -221,6 +223,52 @@ def test_the_per_option_table_is_printed_from_the_committed_csvs(tiny_store: Pat
     closed.stdout.close()
     _, err = closed.communicate(timeout=120)
     assert closed.returncode == 1 and err == "", err
+
+
+def test_the_runs_table_reads_each_run_from_its_csvs(tiny_store: Path, tmp_path: Path) -> None:
+    store = open_store(tiny_store, readonly=True)
+    folder = export(store, RUNS, tmp_path / "tiny")
+    data = read_experiment(folder)
+    ev, tr = data["evaluations"], data["training"]
+    limited = 0
+    for threshold in (0.5, 1.0):
+        table = run_table(folder, threshold).set_index("run")
+        assert sorted(table.index) == sorted(RUNS)
+        for run, row in table.iterrows():
+            g = ev[ev.run == run].sort_values("iteration")
+            hit = g[g.success_rate >= threshold]
+            assert row.rounds == len(g) and row.samples == g.samples.iloc[-1]
+            assert row.best_success == g.success_rate.max() and row.clock == "option"
+            assert row.stop_rule.startswith("option ")
+            if len(hit):
+                first = hit.iloc[0]
+                assert (row.round_to_threshold, row.samples_to_threshold) == (first.iteration, first.samples)
+            else:
+                assert pd.isna(row.round_to_threshold)
+            below = g[g.iteration < hit.iteration.iloc[0]] if len(hit) else g
+            if below.empty:  # reached in round 1: nothing limited it
+                assert pd.isna(row.limiting_option)
+                continue
+            plan = below.plan.iloc[-1].split(" -> ")
+            options = tr[(tr.run == run) & (tr["round"] == below.iteration.iloc[-1])
+                         & tr.edge.isin([f"{a}->{b}" for a, b in itertools.pairwise(plan)])]
+            assert row.limiting_measure == "estimated"
+            assert row.limiting_success == options.estimate_success.min()
+            assert row.limiting_option.replace(" → ", "->") in set(
+                options.edge[options.estimate_success == options.estimate_success.min()])
+            limited += 1
+    assert limited  # some run was below a threshold before reaching it, or never reached it
+    # the committed AntMaze run with the options' clock: 0.890 in round 4 (docs/RESULTS.md)
+    maze = run_table(ROOT / "docs" / "results" / "data" / "antmaze-aavi-clock").iloc[0]
+    assert (maze.round_to_threshold, maze.samples_to_threshold, maze.limiting_option) == (4, 1_626_236, "start → r1")
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "runs_table.py"), "--data", str(tmp_path),
+                          "--family", "rooms", "--threshold", "0.5"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert sum(line.startswith("| tiny | ") for line in out.stdout.splitlines()) == len(RUNS)
+    for bad, says in ((["--threshold", "nan"], "--threshold nan"), (["--family", "ant"], "no runs of family 'ant'")):
+        refused = subprocess.run([sys.executable, str(ROOT / "bench" / "runs_table.py"), "--data", str(tmp_path), *bad],
+                                 capture_output=True, text=True, timeout=120)
+        assert refused.returncode != 0 and says in refused.stderr and "Traceback" not in refused.stderr, refused.stderr
 
 
 def test_a_replay_and_an_export_never_share_a_folder(tiny_store: Path, tmp_path: Path) -> None:

@@ -389,9 +389,18 @@ def main() -> None:
 
         if math.isnan(args.wall_budget) or args.wall_budget <= 0 or args.rounds <= 0:
             sys.exit("ant_bench: error: --wall-budget and --rounds must be positive numbers")
+        import signal
+
+        from avi_orch.executors import interrupt
+
+        for signum in (signal.SIGTERM, signal.SIGINT):  # both stop the rounds as Ctrl-C does, as `avi-orch run`
+            signal.signal(signum, interrupt)
         try:
             train(args.rounds, args.steps, args.store, args.workers, args.settings, args.name, args.until,
                   args.wall_budget, args.task, args.results_data)
+        except KeyboardInterrupt:  # finished jobs are in the store, whole; the rest are redone on resume
+            print("\nant_bench: interrupted; the same command resumes from the store", file=sys.stderr)
+            sys.exit(130)
         except TrackingError as exc:  # a bad --results-data
             sys.exit(f"ant_bench: error: {exc}")
         except StoreError as exc:  # the run is already running, the store is locked or damaged

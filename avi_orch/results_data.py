@@ -396,13 +396,20 @@ def run_table(folder: str | Path, threshold: float = 0.8) -> pd.DataFrame:
     with the clock they were replayed under and have no options of their own."""
     data = read_checked(Path(folder))
     ev, tr, meta = data["evaluations"], data["training"], data["meta"]
+    missing = [c for c in ("run", "task", "iteration", "samples", "success_rate", "wall_seconds") if c not in ev]
+    if missing and len(ev.columns):
+        raise ValueError(f"{folder}: evaluations.csv lacks {', '.join(missing)}; it is not an export of "
+                         "bench/export_results.py (repair it from git or export it again)")
     replay = meta.get("kind") == "replay"
     rows = []
     for run, g in ev.groupby("run", sort=True):
         g = g.sort_values("iteration")
         settings = run_settings(data, str(run))
         avi, evaluation = settings.get("avi", {}), settings.get("evaluation", {})
-        clock = meta["exports"].get(run, {}).get("clock") if replay else evaluation.get("clock", "episode")
+        if replay:
+            clock = meta.get("exports", {}).get(run, {}).get("clock")
+        else:  # exported before `evaluation.clock` (9ef56d2): the episode's; no settings at all: unknown
+            clock = evaluation.get("clock", "episode") if settings else None
         algorithm = str(g.algorithm.iloc[0]) if "algorithm" in g and g.algorithm.notna().any() else "a-avi"
         hierarchical = algorithm in ("a-avi", "r-avi") or replay
         best = g.loc[g.success_rate.idxmax()]

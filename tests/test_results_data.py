@@ -258,6 +258,12 @@ def test_the_runs_table_reads_each_run_from_its_csvs(tiny_store: Path, tmp_path:
                 options.edge[options.estimate_success == options.estimate_success.min()])
             limited += 1
     assert limited  # some run was below a threshold before reaching it, or never reached it
+    cut = tmp_path / "cut"
+    shutil.copytree(folder, cut)
+    ev.drop(columns=["success_rate"]).to_csv(cut / "evaluations.csv", index=False)
+    with pytest.raises(ValueError, match=re.escape("evaluations.csv lacks success_rate")):
+        run_table(cut)
+    shutil.rmtree(cut)
     # the committed AntMaze run with the options' clock: 0.890 in round 4 (docs/RESULTS.md)
     maze = run_table(ROOT / "docs" / "results" / "data" / "antmaze-aavi-clock").iloc[0]
     assert (maze.round_to_threshold, maze.samples_to_threshold, maze.limiting_option) == (4, 1_626_236, "start → r1")

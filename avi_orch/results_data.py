@@ -392,8 +392,9 @@ def run_table(folder: str | Path, threshold: float = 0.8) -> pd.DataFrame:
     success reached ``threshold`` (its samples and wall seconds), and the limiting option: the plan's
     option of lowest estimated success (``estimate_success``; in folders exported before it, the
     recent training success) in the last round below ``threshold``, ties to the one that ended
-    farthest from its target. A replay's runs are labelled
-    with the clock they were replayed under and have no options of their own."""
+    farthest from its target. A replay's runs are labelled with the clock they were replayed under,
+    name the run they replay (``replay_of``) and have no options of their own; ``family`` is the
+    task's family where the run's settings give it."""
     data = read_checked(Path(folder))
     ev, tr, meta = data["evaluations"], data["training"], data["meta"]
     missing = [c for c in ("run", "task", "iteration", "samples", "success_rate", "wall_seconds") if c not in ev]
@@ -406,8 +407,9 @@ def run_table(folder: str | Path, threshold: float = 0.8) -> pd.DataFrame:
         g = g.sort_values("iteration")
         settings = run_settings(data, str(run))
         avi, evaluation = settings.get("avi", {}), settings.get("evaluation", {})
+        export = meta.get("exports", {}).get(run, {}) if replay else {}
         if replay:
-            clock = meta.get("exports", {}).get(run, {}).get("clock")
+            clock = export.get("clock")
         else:  # exported before `evaluation.clock` (9ef56d2): the episode's; no settings at all: unknown
             clock = evaluation.get("clock", "episode") if settings else None
         algorithm = str(g.algorithm.iloc[0]) if "algorithm" in g and g.algorithm.notna().any() else "a-avi"
@@ -417,6 +419,7 @@ def run_table(folder: str | Path, threshold: float = 0.8) -> pd.DataFrame:
         below = g[g.iteration < hit.iteration.iloc[0]] if len(hit) else g
         row: dict[str, Any] = {
             "experiment": Path(folder).name, "run": run, "task": g.task.iloc[0],
+            "family": settings.get("family"), "replay_of": export.get("replay_of"),
             "algorithm": algorithm + (" (replay)" if replay else ""),
             "seed": int(g.seed.iloc[0]) if "seed" in g and g.seed.notna().any() else None,
             "clock": clock if hierarchical else None,

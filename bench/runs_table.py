@@ -21,17 +21,7 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from avi_orch.results_data import read_checked, run_settings, run_table  # noqa: E402
-
-
-def families(folders: list[Path]) -> dict[str, str]:
-    """Run name -> its task's family, over the exported (not replayed) runs of ``folders``."""
-    out: dict[str, str] = {}
-    for folder in folders:
-        data = read_checked(folder)
-        for run in data["runs"].run if len(data["runs"]) else []:
-            out[str(run)] = str(run_settings(data, str(run)).get("family", ""))
-    return out
+from avi_orch.results_data import run_table  # noqa: E402
 
 
 def cell(value: object, spec: str = "") -> str:
@@ -69,21 +59,16 @@ def main(argv: list[str] | None = None) -> None:
     if not folders:
         ap.error(f"no experiment folders (with evaluations.csv) under {args.data}")
     try:
-        family_of = families(folders) if args.family else {}
-        tables = []
-        for folder in folders:
-            table = run_table(folder, args.threshold)
-            if args.family and len(table):
-                meta = read_checked(folder)["meta"]
-                exports = meta.get("exports", {})
-                runs = [exports.get(r, {}).get("replay_of", r) if meta.get("kind") == "replay" else r
-                        for r in table.run]
-                table = table[[family_of.get(r) == args.family for r in runs]]
-            tables.append(table)
+        tables = [t for t in (run_table(folder, args.threshold) for folder in folders) if len(t)]
     except ValueError as exc:
         sys.exit(f"runs_table: error: {exc}")
-    table = pd.concat([t for t in tables if len(t)], ignore_index=True) if any(len(t) for t in tables) else None
-    if table is None:
+    table = pd.concat(tables, ignore_index=True) if tables else None
+    if table is not None and args.family:  # a replay belongs to the family of the run it replays
+        family_of = dict(zip(table.run[table.replay_of.isna()], table.family[table.replay_of.isna()], strict=True))
+        family = [family_of.get(of) if isinstance(of, str) else f for f, of in zip(table.family, table.replay_of,
+                                                                                   strict=True)]
+        table = table[[f == args.family for f in family]]
+    if table is None or not len(table):
         sys.exit(f"runs_table: error: no runs{f' of family {args.family!r}' if args.family else ''} under {args.data}")
     print(markdown(table, args.threshold))
 

@@ -234,6 +234,7 @@ def test_the_runs_table_reads_each_run_from_its_csvs(tiny_store: Path, tmp_path:
     for threshold in (0.5, 1.0):
         table = run_table(folder, threshold).set_index("run")
         assert sorted(table.index) == sorted(RUNS)
+        assert (table.family == "rooms").all() and table.replay_of.isna().all()
         for run, row in table.iterrows():
             g = ev[ev.run == run].sort_values("iteration")
             hit = g[g.success_rate >= threshold]
@@ -267,10 +268,14 @@ def test_the_runs_table_reads_each_run_from_its_csvs(tiny_store: Path, tmp_path:
     # the committed AntMaze run with the options' clock: 0.890 in round 4 (docs/RESULTS.md)
     maze = run_table(ROOT / "docs" / "results" / "data" / "antmaze-aavi-clock").iloc[0]
     assert (maze.round_to_threshold, maze.samples_to_threshold, maze.limiting_option) == (4, 1_626_236, "start → r1")
+    replayed = ev[ev.run == RUNS[0]].assign(task="four-rooms-tiny (episode clock, replayed)")
+    replay = run_table(export_replay(replayed, tmp_path / "replay", {"replay_of": RUNS[0], "clock": "episode"}))
+    assert replay.replay_of.tolist() == [RUNS[0]] and replay.clock.tolist() == ["episode"]
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "runs_table.py"), "--data", str(tmp_path),
                           "--family", "rooms", "--threshold", "0.5"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert sum(line.startswith("| tiny | ") for line in out.stdout.splitlines()) == len(RUNS)
+    assert sum(line.startswith("| replay | ") for line in out.stdout.splitlines()) == 1  # the family of its run
     for bad, says in ((["--threshold", "nan"], "--threshold nan"), (["--family", "ant"], "no runs of family 'ant'")):
         refused = subprocess.run([sys.executable, str(ROOT / "bench" / "runs_table.py"), "--data", str(tmp_path), *bad],
                                  capture_output=True, text=True, timeout=120)

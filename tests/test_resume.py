@@ -4,6 +4,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from avi_orch.stages import STAGES, JobSpec
 from avi_orch.store import read_payload
 from avi_orch.store.health import lock_held
 
-from .conftest import TINY, cli, run_cli
+from .conftest import JOBS, ROOT, TINY, cli, run_cli
 
 pytestmark = pytest.mark.fault  # the whole module (see pyproject's markers)
 
@@ -280,3 +281,22 @@ def test_ars_checkpoint_resume_is_bit_identical(tmp_path, monkeypatch):
     for k in uninterrupted:
         assert np.array_equal(uninterrupted[k].numpy(), resumed[k].numpy()), k
 
+
+def test_ant_bench_stops_on_ctrl_c_in_one_line_and_resumes(tmp_path):
+    """bench/ant_bench.py, the ant runs' driver: Ctrl-C between rounds says how to go on, exit 130, and the
+    same command carries on from the finished round."""
+    command = [sys.executable, str(ROOT / "bench" / "ant_bench.py"), "--no-throughput", "--task",
+               str(JOBS / "ant_maze_smoke.toml"), "--rounds", "2", "--store", str(tmp_path / "s"), "--name", "smoke"]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert proc.stdout is not None
+    for line in proc.stdout:  # round 1 is evaluated: interrupt round 2
+        if line.startswith("round  1/"):
+            break
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.strip() == "ant_bench: interrupted; the same command resumes from the store"
+    again = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert open_store(tmp_path / "s").table("evaluations", run="smoke").iteration.tolist() == [1, 2]

@@ -4,7 +4,7 @@ import json
 import os
 import signal
 import subprocess
-import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -147,15 +147,34 @@ def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, mon
 
 
 @pytest.mark.fault
+def whole_checkpoint(store: Path) -> bool:
+    """Whether some TD3 job has a checkpoint that resumes: its buffer and, written after it, its learner."""
+    for npz in (store / "checkpoints").glob("*.replay.npz"):
+        pt = npz.with_name(npz.name.removesuffix(".replay.npz") + ".pt")
+        try:
+            if pt.stat().st_mtime_ns >= npz.stat().st_mtime_ns:
+                return True
+        except FileNotFoundError:  # not written yet, or its job just finished
+            pass
+    return False
+
+
 def test_sigkilled_ant_run_resumes_to_the_same_tables(tmp_path, smoke_run):
-    """Killed 0.5 s after a TD3 job's first checkpoint, resumed: the smoke run's tables, uninterrupted."""
+    """SIGKILLed while a TD3 job has a whole checkpoint, resumed: the smoke run's tables, uninterrupted.
+
+    The run is frozen (SIGSTOP) before it is looked at and killed, so the checkpoint seen is the one the
+    kill leaves: a fixed sleep after the buffer's file appeared lost that race when another test's fsyncs
+    slowed the learner's write, or when the job finished first."""
     root, _, _ = smoke_run
     store_b = tmp_path / "b"
     proc = subprocess.Popen(cli("run", SMOKE, "--store", store_b, "--name", "r", "--checkpoint-steps", "100"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    wait_for(lambda: any((store_b / "checkpoints").glob("*.replay.npz")) if (store_b / "checkpoints").exists()
-             else False, proc)
-    time.sleep(0.5)
+    while True:
+        wait_for(lambda: whole_checkpoint(store_b), proc)
+        os.killpg(proc.pid, signal.SIGSTOP)
+        if whole_checkpoint(store_b):
+            break
+        os.killpg(proc.pid, signal.SIGCONT)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     out = run_cli("resume", "r", "--store", store_b)

@@ -163,8 +163,8 @@ def test_sigkilled_ant_run_resumes_to_the_same_tables(tmp_path, smoke_run):
     """SIGKILLed while a TD3 job has a whole checkpoint, resumed: the smoke run's tables, uninterrupted.
 
     The run is frozen (SIGSTOP) before it is looked at and killed, so the checkpoint seen is the one the
-    kill leaves: a fixed sleep after the buffer's file appeared lost that race when another test's fsyncs
-    slowed the learner's write, or when the job finished first."""
+    kill leaves. A fixed sleep after the buffer's file appeared could catch a learner's half not yet
+    written, or a job already finished."""
     root, _, _ = smoke_run
     store_b = tmp_path / "b"
     proc = subprocess.Popen(cli("run", SMOKE, "--store", store_b, "--name", "r", "--checkpoint-steps", "100"),

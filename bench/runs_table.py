@@ -64,10 +64,10 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"runs_table: error: {exc}")
     table = pd.concat(tables, ignore_index=True) if tables else None
     if table is not None and args.family:  # a replay belongs to the family of the run it replays
-        family_of = dict(zip(table.run[table.replay_of.isna()], table.family[table.replay_of.isna()], strict=True))
-        family = [family_of.get(of) if isinstance(of, str) else f for f, of in zip(table.family, table.replay_of,
-                                                                                   strict=True)]
-        table = table[[f == args.family for f in family]]
+        own = table.replay_of.isna()
+        family_of = table[own].drop_duplicates("run", keep="last").set_index("run").family
+        family = table.family.where(own, table.replay_of.map(family_of))
+        table = table[family == args.family]
     if table is None or not len(table):
         sys.exit(f"runs_table: error: no runs{f' of family {args.family!r}' if args.family else ''} under {args.data}")
     print(markdown(table, args.threshold))

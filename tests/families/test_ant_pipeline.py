@@ -146,7 +146,6 @@ def test_td3_job_killed_after_a_checkpoint_resumes_bit_identically(tmp_path, mon
         np.testing.assert_array_equal(replay_a[k], replay_b[k])
 
 
-@pytest.mark.fault
 def whole_checkpoint(store: Path) -> bool:
     """Whether some TD3 job has a checkpoint that resumes: its buffer and, written after it, its learner."""
     for npz in (store / "checkpoints").glob("*.replay.npz"):
@@ -159,6 +158,7 @@ def whole_checkpoint(store: Path) -> bool:
     return False
 
 
+@pytest.mark.fault
 def test_sigkilled_ant_run_resumes_to_the_same_tables(tmp_path, smoke_run):
     """SIGKILLed while a TD3 job has a whole checkpoint, resumed: the smoke run's tables, uninterrupted.
 
